@@ -1,0 +1,152 @@
+"""The Par4 reference model (shared/docs/par4-model.md): geometry, frames and joint limits.
+
+Pure numpy, no ROS. Everything else (kinematics, dynamics, trajectory, drive simulation) takes a
+Par4Model built here, so the conventions live in one place.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from .config import ConfigError, load_parameters
+
+N_CHAINS = 4
+DEFAULT_JOINT_NAMES = ("joint_0", "joint_1", "joint_2", "joint_3")
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Lengths in metres (par4-model.md symbols in brackets)."""
+
+    base_radius: float = 0.275       # R
+    arm_length: float = 0.375        # L
+    forearm_length: float = 0.825    # l
+    forearm_spacing: float = 0.110   # f
+    plate_rod_length: float = 0.140  # h
+    plate_half_width: float = 0.070  # a
+    amplification: float = 4.0       # rho
+    max_plate_angle: float = math.pi / 4  # |theta| limit
+    tool_offset: tuple[float, float, float] = (0.0, 0.070, 0.0)  # t, on half 1
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    position_min: float = -0.70
+    position_max: float = 1.50
+    velocity_max: float = 30.0
+    acceleration_max: float = 2500.0
+    internal_singularity_threshold: float = 0.10
+    jacobian_condition_max: float = 1000.0
+
+
+@dataclass(frozen=True)
+class Par4Model:
+    """Geometry plus the derived constant vectors of every chain."""
+
+    geometry: Geometry = field(default_factory=Geometry)
+    limits: JointLimits = field(default_factory=JointLimits)
+    joint_names: tuple[str, ...] = DEFAULT_JOINT_NAMES
+    base_frame: str = "par4_base"
+    tool_frame: str = "par4_tcp"
+
+    def __post_init__(self) -> None:
+        _validate(self)
+        alpha = math.pi / 4 + np.arange(N_CHAINS) * math.pi / 2
+        e = np.stack([np.cos(alpha), np.sin(alpha), np.zeros(N_CHAINS)], axis=1)
+        u = np.stack([-np.sin(alpha), np.cos(alpha), np.zeros(N_CHAINS)], axis=1)
+        a = self.geometry.plate_half_width
+        # Attachment offsets: B_0, B_1 from C (half 2), B_2, B_3 from D (half 1).
+        attach = np.array([[a, 0, 0], [-a, 0, 0], [-a, 0, 0], [a, 0, 0]], dtype=float)
+        for name, value in (("alpha", alpha), ("e", e), ("u", u), ("attach", attach),
+                            ("pivots", self.geometry.base_radius * e),
+                            ("tool_offset", np.asarray(self.geometry.tool_offset, dtype=float))):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    # Declared for type checkers; set in __post_init__.
+    alpha: np.ndarray = field(init=False, repr=False, compare=False)
+    e: np.ndarray = field(init=False, repr=False, compare=False)
+    u: np.ndarray = field(init=False, repr=False, compare=False)
+    attach: np.ndarray = field(init=False, repr=False, compare=False)
+    pivots: np.ndarray = field(init=False, repr=False, compare=False)
+    tool_offset: np.ndarray = field(init=False, repr=False, compare=False)
+
+    @property
+    def max_yaw(self) -> float:
+        return self.geometry.amplification * self.geometry.max_plate_angle
+
+    @classmethod
+    def from_parameters(cls, params: Mapping[str, Any]) -> "Par4Model":
+        """Build from the nested `ros__parameters` mapping of config/par4.yaml (validated)."""
+        geometry_params = dict(params.get("geometry", {}))
+        if "tool_offset" in geometry_params:
+            offset = geometry_params["tool_offset"]
+            if not isinstance(offset, (list, tuple)) or len(offset) != 3:
+                raise ConfigError("geometry.tool_offset: expected a list of 3 numbers (m)")
+            geometry_params["tool_offset"] = tuple(_number(f"geometry.tool_offset[{k}]", v)
+                                                   for k, v in enumerate(offset))
+        geometry = Geometry(**_numbers("geometry", geometry_params, Geometry))
+        limit_params = {key.removeprefix("joint_") if key.startswith("joint_") else key: value
+                        for key, value in dict(params.get("limits", {})).items()}
+        limits = JointLimits(**_numbers("limits", limit_params, JointLimits))
+        names = tuple(params.get("joint_names", DEFAULT_JOINT_NAMES))
+        if len(names) != N_CHAINS or len(set(names)) != N_CHAINS or not all(isinstance(n, str) and n for n in names):
+            raise ConfigError("joint_names: expected 4 distinct non-empty names")
+        return cls(geometry=geometry, limits=limits, joint_names=names,
+                   base_frame=str(params.get("base_frame", "par4_base")),
+                   tool_frame=str(params.get("tool_frame", "par4_tcp")))
+
+    @classmethod
+    def load(cls, path=None) -> "Par4Model":
+        """The model of config/par4.yaml (or of the file at path)."""
+        return cls.from_parameters(load_parameters(path, "par4.yaml"))
+
+
+def _number(key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{key}: expected a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ConfigError(f"{key}: must be finite, got {value}")
+    return value
+
+
+def _numbers(section: str, values: Mapping[str, Any], target: type) -> dict[str, Any]:
+    known = set(target.__dataclass_fields__)
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if key not in known:
+            raise ConfigError(f"{section}.{key}: unknown key (known: {', '.join(sorted(known))})")
+        out[key] = value if key == "tool_offset" else _number(f"{section}.{key}", value)
+    return out
+
+
+def _validate(model: Par4Model) -> None:
+    g, lim = model.geometry, model.limits
+    for key in ("base_radius", "arm_length", "forearm_length", "forearm_spacing", "plate_rod_length",
+                "plate_half_width", "amplification", "max_plate_angle"):
+        value = getattr(g, key)
+        if not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"geometry.{key}: must be a positive finite number, got {value}")
+    if g.max_plate_angle >= math.pi / 2:
+        raise ConfigError(f"geometry.max_plate_angle: must be below pi/2 (plate rods fold), got {g.max_plate_angle}")
+    # The chain can close only if the forearm is longer than the radial gap it must bridge at the
+    # nominal plate; a forearm shorter than the arm-plate offset cannot reach below the base.
+    radial_gap = abs(g.base_radius - math.hypot(g.plate_half_width, g.plate_rod_length / 2))
+    if g.forearm_length + g.arm_length <= radial_gap:
+        raise ConfigError("geometry.forearm_length: the chains cannot close with these lengths")
+    if g.forearm_length <= g.forearm_spacing:
+        raise ConfigError("geometry.forearm_length: must exceed forearm_spacing")
+    if not all(math.isfinite(v) for v in g.tool_offset):
+        raise ConfigError("geometry.tool_offset: must be finite")
+    if not lim.position_min < lim.position_max:
+        raise ConfigError("limits.joint_position_min: must be below joint_position_max")
+    for key in ("velocity_max", "acceleration_max", "jacobian_condition_max"):
+        if not getattr(lim, key) > 0:
+            raise ConfigError(f"limits.joint_{key}: must be positive" if key != "jacobian_condition_max"
+                              else "limits.jacobian_condition_max: must be positive")
+    if not 0 <= lim.internal_singularity_threshold < 1:
+        raise ConfigError("limits.internal_singularity_threshold: must be in [0, 1)")
