@@ -11,7 +11,8 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def ros():
     """rclpy initialised once for the session (real rclpy, in-process)."""
-    rclpy = pytest.importorskip("rclpy") if os.environ.get("PAR4_ALLOW_NO_ROS") else __import__("rclpy")
+    import rclpy
+
     rclpy.init()
     yield rclpy
     rclpy.shutdown()
@@ -34,14 +35,3 @@ def executor(ros):
         node.destroy_node()
     thread.join(timeout=2.0)
 
-
-def wait_for(future, timeout=5.0):
-    """Block until an rclpy future (spun by the executor fixture) is done; return its result."""
-    import time
-
-    deadline = time.monotonic() + timeout
-    while not future.done():
-        if time.monotonic() > deadline:
-            raise TimeoutError("future not done in time")
-        time.sleep(0.001)
-    return future.result()
