@@ -1,0 +1,97 @@
+"""What every par4_ros node shares: config-declared parameters, error codes, a clean main loop."""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+from typing import Any, Callable, Iterable, Mapping
+
+# The simulated robot's default: discovery stays on this host unless the user widened it.
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+import rclpy  # noqa: E402
+from rcl_interfaces.msg import (  # noqa: E402
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+)
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+
+from par4_msgs.msg import ErrorCode  # noqa: E402
+
+from ..codes import Code  # noqa: E402
+from ..config import flatten, unflatten  # noqa: E402
+
+
+def declare_config_parameters(node: Node, params: Mapping[str, Any],
+                              ranges: Mapping[str, tuple[float, float]] | None = None,
+                              descriptions: Mapping[str, str] | None = None,
+                              read_only: Iterable[str] = ()) -> None:
+    """Declare every flattened key of a nested config mapping, default = the config value.
+
+    ranges[name] = (lo, hi) becomes a FloatingPointRange (or IntegerRange for int defaults), which
+    rclpy enforces on every later set; descriptions[name] documents the parameter for `ros2 param describe`.
+    """
+    ranges = ranges or {}
+    descriptions = descriptions or {}
+    read_only = set(read_only)
+    for name, value in flatten(params).items():
+        if isinstance(value, list) and value and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                     for v in value):
+            value = [float(v) for v in value]  # a ROS double array must not mix ints and floats
+        descriptor = ParameterDescriptor(name=name, description=descriptions.get(name, ""),
+                                         read_only=name in read_only)
+        if name in ranges:
+            lo, hi = ranges[name]
+            if isinstance(value, int) and not isinstance(value, bool):
+                descriptor.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+            else:
+                descriptor.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi),
+                                                                      step=0.0)]
+        node.declare_parameter(name, value, descriptor)
+
+
+def nested_parameters(node: Node, prefixes: Iterable[str] = ()) -> dict[str, Any]:
+    """Current values of the node's parameters under the given prefixes, as a nested mapping."""
+    prefixes = tuple(prefixes)
+    flat = {}
+    for name, parameter in node._parameters.items():  # noqa: SLF001 (no public list-all getter in rclpy)
+        if name == "use_sim_time" or (prefixes and not name.startswith(prefixes)):
+            continue
+        value = parameter.value
+        flat[name] = list(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") else value
+    return unflatten(flat)
+
+
+def error_code(code: int, message: str = "") -> ErrorCode:
+    """A par4_msgs/ErrorCode from a core Code (or its int value)."""
+    return ErrorCode(val=int(code), message=message)
+
+
+def success(message: str = "") -> ErrorCode:
+    return error_code(Code.SUCCESS, message)
+
+
+def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, num_threads: int = 4) -> int:
+    """rclpy.init, build the node, spin it; SIGINT and SIGTERM end it cleanly with exit code 0."""
+    rclpy.init(args=sys.argv if args is None else args)
+    node = None
+    executor = MultiThreadedExecutor(num_threads=num_threads)
+    # rclpy handles SIGINT; make SIGTERM (what launch and process managers send) behave the same.
+    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    try:
+        node = node_factory()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        close = getattr(node, "close", None)
+        if callable(close):
+            close()  # nodes that own resources (bus, bag) release them before the context goes
+        executor.shutdown(timeout_sec=1.0)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
