@@ -1,0 +1,109 @@
+"""Build the bridge's pieces from configuration: BridgeConfig, JointScaling, motor models, feed-forward.
+
+The simulated drives' arm model and the bridge's feed-forward come from the same numbers: the dynamics
+core's actuator inertia (par4_ros.dynamics, config/par4.yaml `dynamics`) plus a quarter of the moving
+plate's mass at the elbow radius, its arm gravity moment and its torque limits.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Optional, Sequence
+
+import numpy as np
+
+from ..config import ConfigError, load_parameters
+from ..model import Par4Model
+from .master import ActuatorTorqueModel, BridgeConfig, DriveMaster, load_can_parameters
+from .sim_drive import MotorModel, SimulatedDriveSet
+from .units import JointScaling
+
+FALLBACK_INERTIA = 0.08        # kg m^2: used only if the dynamics core cannot be loaded
+FALLBACK_TORQUE_LIMIT = 70.0   # N.m
+FALLBACK_GRAVITY = 1.16        # N.m
+
+
+def dynamics_defaults(par4_params: Optional[Mapping[str, Any]] = None) -> tuple[np.ndarray, np.ndarray, float, str]:
+    """(inertia (4,), torque limits (4,), gravity amplitude, source) from the dynamics core."""
+    try:
+        from ..dynamics import Par4Dynamics
+        dynamics = Par4Dynamics.from_parameters(par4_params) if par4_params is not None else Par4Dynamics.load()
+        p = dynamics.params
+        arm_length = dynamics.model.geometry.arm_length if hasattr(dynamics, "model") else 0.375
+        moving = p.half_1_total_mass + p.half_2_total_mass + p.payload_mass
+        inertia = np.asarray(dynamics.actuator_inertia, dtype=float) + moving / 4 * arm_length ** 2
+        limits = np.asarray(dynamics.torque_limits, dtype=float)
+        gravity = float(dynamics.gravity_moment * p.gravity)
+        return inertia, limits, gravity, "par4_ros.dynamics"
+    except Exception as error:  # the dynamics core is optional for the bridge; say what was used
+        return (np.full(4, FALLBACK_INERTIA), np.full(4, FALLBACK_TORQUE_LIMIT), FALLBACK_GRAVITY,
+                f"fallback defaults ({error!r})")
+
+
+def motor_models(sim: Mapping[str, Any], par4_params=None) -> tuple[list[MotorModel], str]:
+    inertia, limits, gravity, source = dynamics_defaults(par4_params)
+
+    def vector(key, fallback):
+        values = sim.get(key, [0.0] * 4)
+        if not isinstance(values, (list, tuple)) or len(values) != 4:
+            raise ConfigError(f"sim.{key}: expected 4 numbers, got {values!r}")
+        out = []
+        for k, v in enumerate(values):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"sim.{key}[{k}]: expected a finite number, got {v!r}")
+            out.append(float(v) if v > 0 else float(fallback[k]))
+        return out
+
+    def number(key, default, minimum=0.0):
+        value = sim.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < minimum:
+            raise ConfigError(f"sim.{key}: expected a finite number >= {minimum}, got {value!r}")
+        return float(value)
+
+    inertias, torque_limits = vector("inertia", inertia), vector("torque_limit", limits)
+    g = sim.get("gravity_torque", -1.0)
+    if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g):
+        raise ConfigError(f"sim.gravity_torque: expected a number, got {g!r}")
+    gravity_torque = float(g) if g >= 0 else gravity
+    bandwidth = number("bandwidth", 40.0, 1e-3)
+    damping = number("damping", 0.9, 1e-3)
+    friction = number("viscous_friction", 0.2)
+    models = [MotorModel(inertia=inertias[k], torque_limit=torque_limits[k], gravity_torque=gravity_torque,
+                         viscous_friction=friction, bandwidth_hz=bandwidth, damping=damping) for k in range(4)]
+    return models, source
+
+
+def initial_positions(sim: Mapping[str, Any], model: Par4Model) -> list[float]:
+    values = sim.get("initial_position", [0.6] * 4)
+    if not isinstance(values, (list, tuple)) or len(values) != 4 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and model.limits.position_min <= v <= model.limits.position_max
+            for v in values):
+        raise ConfigError(f"sim.initial_position: expected 4 angles within the joint limits, got {values!r}")
+    return [float(v) for v in values]
+
+
+def feedforward_model(config: BridgeConfig, motors: Sequence[MotorModel]):
+    if config.feedforward == "none":
+        return None
+    return ActuatorTorqueModel([m.inertia for m in motors], motors[0].gravity_torque, motors[0].viscous_friction)
+
+
+def build(params: Mapping[str, Any], model: Par4Model, par4_params=None, simulate: Optional[bool] = None,
+          sim_node_ids: Optional[Sequence[int]] = None):
+    """(DriveMaster, SimulatedDriveSet or None, note) from the nested can.yaml parameters.
+
+    Nothing is started: call sims.start() (if any), then master.open() and master.boot()."""
+    config = BridgeConfig.from_parameters(params)
+    scaling = JointScaling.from_parameters(params.get("drives", {}))
+    motors, source = motor_models(params.get("sim", {}), par4_params)
+    simulate = config.simulate if simulate is None else simulate
+    sims = None
+    if simulate:
+        sims = SimulatedDriveSet.from_parameters(
+            {"node_ids": list(config.node_ids), "channel": config.channel}, scaling, motors,
+            node_ids=sim_node_ids, initial_positions=initial_positions(params.get("sim", {}), model))
+    master = DriveMaster(config, scaling, model, torque_model=feedforward_model(config, motors))
+    return master, sims, f"drive model from {source}"
+
+
+def default_parameters() -> dict[str, Any]:
+    return load_can_parameters()

@@ -1,0 +1,194 @@
+"""Playing time-stamped joint trajectories on the bridge's own (monotonic) clock.
+
+A JointTrajectory's points carry positions and, usually, velocities and accelerations. Between two
+points the player evaluates the quintic Hermite polynomial that matches position, velocity and
+acceleration at both ends (cubic Hermite with velocities only, linear with positions only), so the
+interpolated setpoints are consistent with the points' derivatives. Before the first point's time the
+player holds the first point; after the last it holds the last point at rest.
+
+A new trajectory replaces the one playing from the new one's start time on. `check_samples`
+evaluates a trajectory at the SYNC period before it is accepted, so limits and the maximum step per
+period are known to hold for everything the trajectory itself will put on the bus.
+"""
+from __future__ import annotations
+
+import bisect
+import threading
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from ..codes import Code
+
+
+class TrajectoryError(ValueError):
+    def __init__(self, code: Code, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass
+class JointTrajectory:
+    """times (N,) from the start in s, strictly increasing from >= 0; positions (N, J) rad; optional
+    velocities and accelerations (N, J). start_time: monotonic time at which t = 0 plays."""
+
+    times: np.ndarray
+    positions: np.ndarray
+    velocities: Optional[np.ndarray] = None
+    accelerations: Optional[np.ndarray] = None
+    start_time: float = 0.0
+    received_time: float = 0.0  # monotonic arrival, for the latency figure
+    late: bool = False          # its stamp was already past on arrival
+    coefficients: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.times = np.asarray(self.times, dtype=float)
+        self.positions = np.asarray(self.positions, dtype=float)
+        if self.positions.ndim != 2 or self.times.ndim != 1 or len(self.times) != len(self.positions):
+            raise TrajectoryError(Code.INVALID_INPUT, f"trajectory: expected times (N,) and positions (N, J), got "
+                                                      f"{self.times.shape} and {self.positions.shape}")
+        n = len(self.times)
+        if n == 0:
+            raise TrajectoryError(Code.INVALID_INPUT, "trajectory: no points")
+        for name in ("velocities", "accelerations"):
+            value = getattr(self, name)
+            if value is not None:
+                value = np.asarray(value, dtype=float)
+                if value.shape != self.positions.shape:
+                    raise TrajectoryError(Code.INVALID_INPUT, f"trajectory: {name} shape {value.shape} differs "
+                                                              f"from positions {self.positions.shape}")
+                setattr(self, name, value)
+        for name in ("times", "positions", "velocities", "accelerations"):
+            value = getattr(self, name)
+            if value is not None and not np.all(np.isfinite(value)):
+                raise TrajectoryError(Code.INVALID_INPUT, f"trajectory: {name} contain NaN or infinity")
+        if self.times[0] < 0 or np.any(np.diff(self.times) <= 0):
+            raise TrajectoryError(Code.INVALID_INPUT, "trajectory: time_from_start must be >= 0 and strictly increasing")
+        self.coefficients = _hermite_coefficients(self.times, self.positions, self.velocities, self.accelerations)
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1])
+
+    @property
+    def end_time(self) -> float:
+        return self.start_time + self.duration
+
+    def evaluate(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions, velocities, accelerations at trajectory times t (scalar -> (J,), array (M,) -> (M, J))."""
+        t_array = np.atleast_1d(np.asarray(t, dtype=float))
+        times = self.times
+        if len(times) == 1:
+            shape = (len(t_array), self.positions.shape[1])
+            p = np.broadcast_to(self.positions[0], shape).copy()
+            v, a = np.zeros(shape), np.zeros(shape)
+        else:
+            segment = np.clip(np.searchsorted(times, t_array, side="right") - 1, 0, len(times) - 2)
+            duration = (times[segment + 1] - times[segment])[:, None]
+            s = np.clip((t_array - times[segment]) / duration[:, 0], 0.0, 1.0)[:, None]
+            c = self.coefficients[segment]  # (M, 6, J)
+            p = c[:, 0] + s * (c[:, 1] + s * (c[:, 2] + s * (c[:, 3] + s * (c[:, 4] + s * c[:, 5]))))
+            dp = c[:, 1] + s * (2 * c[:, 2] + s * (3 * c[:, 3] + s * (4 * c[:, 4] + s * 5 * c[:, 5])))
+            ddp = 2 * c[:, 2] + s * (6 * c[:, 3] + s * (12 * c[:, 4] + s * 20 * c[:, 5]))
+            v, a = dp / duration, ddp / duration ** 2
+            outside = ((t_array < times[0]) | (t_array > times[-1]))[:, None]
+            v = np.where(outside, 0.0, v)
+            a = np.where(outside, 0.0, a)
+        if np.ndim(t) == 0:
+            return p[0], v[0], a[0]
+        return p, v, a
+
+
+def _hermite_coefficients(times, positions, velocities, accelerations) -> np.ndarray:
+    """(N-1, 6, J) coefficients in the normalised segment time s in [0, 1]."""
+    n, joints = positions.shape
+    coefficients = np.zeros((max(n - 1, 1), 6, joints))
+    if n < 2:
+        coefficients[0, 0] = positions[0]
+        return coefficients
+    T = np.diff(times)[:, None]
+    p0, p1 = positions[:-1], positions[1:]
+    dp = p1 - p0
+    coefficients[:, 0] = p0
+    if velocities is None:
+        coefficients[:, 1] = dp  # linear
+        return coefficients
+    v0, v1 = velocities[:-1] * T, velocities[1:] * T
+    coefficients[:, 1] = v0
+    if accelerations is None:
+        coefficients[:, 2] = 3 * dp - 2 * v0 - v1
+        coefficients[:, 3] = -2 * dp + v0 + v1
+        return coefficients
+    a0, a1 = accelerations[:-1] * T ** 2, accelerations[1:] * T ** 2
+    coefficients[:, 2] = a0 / 2
+    coefficients[:, 3] = 10 * dp - 6 * v0 - 4 * v1 - 1.5 * a0 + 0.5 * a1
+    coefficients[:, 4] = -15 * dp + 8 * v0 + 7 * v1 + 1.5 * a0 - a1
+    coefficients[:, 5] = 6 * dp - 3 * v0 - 3 * v1 - 0.5 * a0 + 0.5 * a1
+    return coefficients
+
+
+def check_samples(trajectory: JointTrajectory, period: float, position_min: float, position_max: float,
+                  velocity_max: float, max_step: float) -> None:
+    """Raise TrajectoryError unless every setpoint the trajectory produces at the SYNC period is within
+    the joint limits, the velocity limit and the maximum step per period."""
+    duration = trajectory.duration
+    t = np.arange(0.0, duration + period, period)
+    t[-1] = min(t[-1], duration)
+    p, v, _ = trajectory.evaluate(t)
+    low, high = np.min(p), np.max(p)
+    if low < position_min or high > position_max:
+        worst = np.unravel_index(np.argmax(np.maximum(position_min - p, p - position_max)), p.shape)
+        raise TrajectoryError(Code.JOINT_LIMITS, f"trajectory: joint_{worst[1]} reaches {p[worst]:.4f} rad at "
+                                                 f"t = {t[worst[0]]:.4f} s, outside [{position_min}, {position_max}]")
+    speed = np.max(np.abs(v)) if len(v) else 0.0
+    if speed > velocity_max * (1 + 1e-9):
+        raise TrajectoryError(Code.JOINT_LIMITS, f"trajectory: joint speed {speed:.3f} rad/s above the limit "
+                                                 f"{velocity_max} rad/s")
+    if len(p) > 1:
+        step = np.max(np.abs(np.diff(p, axis=0)))
+        if step > max_step:
+            raise TrajectoryError(Code.JOINT_LIMITS, f"trajectory: a step of {step:.4f} rad per period exceeds "
+                                                     f"max_step_per_period {max_step}")
+
+
+class TrajectoryPlayer:
+    """Holds the playing trajectory and the ones queued to replace it; thread-safe."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._current: Optional[JointTrajectory] = None
+        self._pending: list[JointTrajectory] = []  # sorted by start_time
+
+    def submit(self, trajectory: JointTrajectory) -> None:
+        with self._lock:
+            # A trajectory replaces everything that would start at or after its own start.
+            self._pending = [p for p in self._pending if p.start_time < trajectory.start_time]
+            keys = [p.start_time for p in self._pending]
+            self._pending.insert(bisect.bisect_right(keys, trajectory.start_time), trajectory)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._current = None
+            self._pending = []
+
+    def active_at(self, now: float) -> Optional[JointTrajectory]:
+        """The trajectory that governs time `now` (promoting queued ones whose start has come)."""
+        with self._lock:
+            while self._pending and self._pending[0].start_time <= now:
+                self._current = self._pending.pop(0)
+            return self._current
+
+    def expected_at(self, when: float) -> Optional[JointTrajectory]:
+        """The trajectory that will govern time `when`, without changing anything."""
+        with self._lock:
+            candidate = self._current
+            for p in self._pending:
+                if p.start_time <= when:
+                    candidate = p
+            return candidate
+
+    @property
+    def busy(self) -> bool:
+        with self._lock:
+            return bool(self._pending) or self._current is not None

@@ -1,0 +1,641 @@
+"""Simulated CiA 402 servo drives on a python-can bus (the `virtual` interface by default).
+
+One SimulatedDrive per node id, all served by one SimulatedDriveSet (one bus, one receive thread, one
+heartbeat thread), so that four drives cost two Python threads. Each drive has:
+- NMT slave (boot-up message, start/stop/pre-operational/reset), heartbeat producer (0x1017);
+- an SDO server (canopen.LocalNode) over an object dictionary with the objects the bridge uses;
+- PDO mapping read from its object dictionary at NMT start (RPDO 0x1400/0x1600, TPDO 0x1800/0x1A00...);
+- the CiA 402 state machine (par4_ros.drives.cia402) in cyclic synchronous position mode;
+- a motor and arm model per joint: inertia (the dynamics core's actuator inertia), arm gravity, viscous
+  friction, a torque limit, and a PD position loop with torque feed-forward at an internal rate of
+  4 kHz. The target latched at each SYNC is reached linearly over one interpolation period; with no new
+  SYNC the drive holds its last target. When the torque limit is hit the arm lags and then overshoots.
+- fault injection: drive fault with EMCY, heartbeat stop, frozen TPDOs.
+Positions are in counts etc. on the bus, exactly like a real drive; units.JointScaling converts.
+"""
+from __future__ import annotations
+
+import math
+import queue
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterable, Sequence
+
+import can
+from can.interfaces.virtual import VirtualBus
+import canopen
+from canopen import objectdictionary as odlib
+from canopen.sdo import SdoAbortedError
+
+from . import cia402, emcy
+from .cia402 import State
+from .units import JointScaling
+
+NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL = 0x00, 0x04, 0x05, 0x7F
+NMT_STATE_NAMES = {NMT_BOOTUP: "BOOTUP", NMT_STOPPED: "STOPPED", NMT_OPERATIONAL: "OPERATIONAL",
+                   NMT_PRE_OPERATIONAL: "PRE-OPERATIONAL"}
+NMT_START, NMT_STOP, NMT_ENTER_PRE_OPERATIONAL, NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x01, 0x02, 0x80, 0x81, 0x82
+SYNC_COB_ID = 0x080
+INTERNAL_RATE_HZ = 4000.0
+MAX_CATCH_UP_S = 0.1  # longest gap the model integrates at once (a stalled master)
+
+ABORT_CANNOT_MAP = 0x06040041
+ABORT_PDO_TOO_LONG = 0x06040042
+ABORT_VALUE_RANGE = 0x06090030
+
+
+@dataclass
+class MotorModel:
+    """One joint's drive and arm, at the arm side (SI units)."""
+
+    inertia: float = 0.2             # kg m^2 (i_a + i_m + m5 L^2)
+    torque_limit: float = 190.0      # N.m
+    gravity_torque: float = 0.0      # N.m: gravity pulls the arm down with gravity_torque * cos(q)
+    viscous_friction: float = 0.2    # N.m s / rad
+    bandwidth_hz: float = 40.0       # position loop
+    damping: float = 0.9
+
+    def __post_init__(self) -> None:
+        for name in ("inertia", "torque_limit", "bandwidth_hz", "damping"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"MotorModel.{name}: must be positive and finite, got {value}")
+        if not (math.isfinite(self.viscous_friction) and self.viscous_friction >= 0):
+            raise ValueError("MotorModel.viscous_friction: must be >= 0")
+        if not math.isfinite(self.gravity_torque):
+            raise ValueError("MotorModel.gravity_torque: must be finite")
+
+    @property
+    def stiffness(self) -> float:
+        omega = 2 * math.pi * self.bandwidth_hz
+        return self.inertia * omega * omega
+
+    @property
+    def damping_gain(self) -> float:
+        return 2 * self.damping * 2 * math.pi * self.bandwidth_hz * self.inertia
+
+
+# Objects the simulated drive maps into PDOs: index -> (struct format, data type).
+MAPPABLE = {
+    cia402.CONTROLWORD: ("<H", odlib.UNSIGNED16),
+    cia402.STATUSWORD: ("<H", odlib.UNSIGNED16),
+    cia402.TARGET_POSITION: ("<i", odlib.INTEGER32),
+    cia402.TORQUE_OFFSET: ("<h", odlib.INTEGER16),
+    cia402.POSITION_ACTUAL: ("<i", odlib.INTEGER32),
+    cia402.VELOCITY_ACTUAL: ("<i", odlib.INTEGER32),
+    cia402.TORQUE_ACTUAL: ("<h", odlib.INTEGER16),
+    cia402.MODES_OF_OPERATION_DISPLAY: ("<b", odlib.INTEGER8),
+}
+RPDO_WRITABLE = (cia402.CONTROLWORD, cia402.TARGET_POSITION, cia402.TORQUE_OFFSET)
+N_PDO = 4  # RPDO1..4, TPDO1..4
+
+
+def _variable(name, index, subindex, data_type, default, access="rw", mappable=False):
+    var = odlib.ODVariable(name, index, subindex)
+    var.data_type = data_type
+    var.default = default
+    var.access_type = access
+    var.pdo_mappable = mappable
+    return var
+
+
+def build_object_dictionary(node_id: int, rated_torque_mnm: int) -> canopen.ObjectDictionary:
+    """The object dictionary of one simulated drive (communication profile + CiA 402 objects)."""
+    od = canopen.ObjectDictionary()
+    od.node_id = node_id
+    u8, u16, u32, i8, i16, i32 = (odlib.UNSIGNED8, odlib.UNSIGNED16, odlib.UNSIGNED32,
+                                  odlib.INTEGER8, odlib.INTEGER16, odlib.INTEGER32)
+    od.add_object(_variable("Device type", 0x1000, 0, u32, cia402.DEVICE_TYPE_SERVO, "ro"))
+    od.add_object(_variable("Error register", 0x1001, 0, u8, 0, "ro"))
+    od.add_object(_variable("Producer heartbeat time", 0x1017, 0, u16, 0))
+    identity = odlib.ODRecord("Identity", 0x1018)
+    for sub, (name, value) in enumerate((("Highest sub-index", 4), ("Vendor-ID", 0x00000050),
+                                         ("Product code", 0x00000402), ("Revision", 1), ("Serial", node_id))):
+        identity.add_member(_variable(name, 0x1018, sub, u8 if sub == 0 else u32, value, "ro"))
+    od.add_object(identity)
+    for k in range(N_PDO):
+        for comm_index, map_index, base in ((0x1400 + k, 0x1600 + k, 0x200), (0x1800 + k, 0x1A00 + k, 0x180)):
+            comm = odlib.ODRecord(f"PDO communication {comm_index:04X}", comm_index)
+            comm.add_member(_variable("Highest sub-index", comm_index, 0, u8, 2, "ro"))
+            comm.add_member(_variable("COB-ID", comm_index, 1, u32, (base + 0x100 * k + node_id) | 0x80000000))
+            comm.add_member(_variable("Transmission type", comm_index, 2, u8, 1))
+            od.add_object(comm)
+            mapping = odlib.ODRecord(f"PDO mapping {map_index:04X}", map_index)
+            mapping.add_member(_variable("Number of entries", map_index, 0, u8, 0))
+            for sub in range(1, 9):
+                mapping.add_member(_variable(f"Entry {sub}", map_index, sub, u32, 0))
+            od.add_object(mapping)
+    for index, (fmt, data_type) in MAPPABLE.items():
+        od.add_object(_variable(f"0x{index:04X}", index, 0, data_type, 0,
+                                "rw" if index in RPDO_WRITABLE else "ro", mappable=True))
+    od.add_object(_variable("Quick stop option code", cia402.QUICK_STOP_OPTION, 0, i16, 2))
+    od.add_object(_variable("Modes of operation", cia402.MODES_OF_OPERATION, 0, i8, 0))
+    od.add_object(_variable("Following error window", cia402.FOLLOWING_ERROR_WINDOW, 0, u32, 0xFFFFFFFF))
+    od.add_object(_variable("Motor rated torque", cia402.RATED_TORQUE, 0, u32, rated_torque_mnm, "ro"))
+    od.add_object(_variable("Quick stop deceleration", cia402.QUICK_STOP_DECELERATION, 0, u32, 0))
+    period = odlib.ODRecord("Interpolation time period", cia402.INTERPOLATION_PERIOD)
+    period.add_member(_variable("Highest sub-index", cia402.INTERPOLATION_PERIOD, 0, u8, 2, "ro"))
+    period.add_member(_variable("Interpolation time period value", cia402.INTERPOLATION_PERIOD, 1, u8, 1))
+    period.add_member(_variable("Interpolation time index", cia402.INTERPOLATION_PERIOD, 2, i8, -3))
+    od.add_object(period)
+    return od
+
+
+@dataclass
+class _PdoLayout:
+    cob_id: int
+    entries: list  # [(index, struct format)]
+    size: int
+
+
+class SimulatedDrive:
+    """One CiA 402 slave: protocol state, object dictionary, motor model (see the module docstring)."""
+
+    def __init__(self, node_id: int, scaling: JointScaling, motor: MotorModel, initial_position: float = 0.0):
+        if not 1 <= node_id <= 127:
+            raise ValueError(f"node id must be 1..127, got {node_id}")
+        self.node_id = node_id
+        self.scaling = scaling  # one joint
+        self.motor = motor
+        self.rated_torque = float(scaling.rated_torque[0])
+        self._counts_per_rad = float(scaling.counts_per_radian[0])
+        self._direction = float(scaling.direction[0])
+        self._zero = float(scaling.zero_offset[0])
+        self._torque_scale = float(scaling.gear_ratio[0] * scaling.rated_torque[0])  # N.m at the arm per rated
+        self.local = canopen.LocalNode(node_id, build_object_dictionary(node_id, round(self.rated_torque * 1000)))
+        self.local.add_read_callback(self._on_sdo_read)
+        self.local.add_write_callback(self._on_sdo_write)
+        self.lock = threading.RLock()
+        self._od_cache: dict[tuple[int, int], int] = {}
+        # Protocol state.
+        self.nmt_state = NMT_BOOTUP
+        self.state = State.NOT_READY_TO_SWITCH_ON
+        self.controlword = 0
+        self.error_register = 0
+        self.last_emcy_code = 0
+        self.rpdo_layouts: dict[int, _PdoLayout] = {}
+        self.tpdo_layouts: list[_PdoLayout] = []
+        self.pending_target: int | None = None  # counts, from the latest RPDO, applied at the next SYNC
+        self.torque_offset = 0                   # per mille
+        # Fault injection.
+        self.heartbeat_enabled = True
+        self.tpdos_frozen = False
+        # Motor and arm (rad, rad/s at the arm).
+        self.q = float(initial_position)
+        self.qd = 0.0
+        self.torque = 0.0
+        self.reference = self.q           # interpolated position reference
+        self.segment_start = self.q       # CSP linear interpolation from here ...
+        self.segment_end = self.q         # ... to the target latched at the last SYNC
+        self.segment_elapsed = 0.0
+        self.quick_stop_velocity = 0.0
+        self.last_sync_time: float | None = None
+        self.next_heartbeat = 0.0
+        self.rpdo_count = 0
+        self.sync_count = 0
+        self.clamped_targets = 0
+
+    # -- object dictionary --------------------------------------------------------------------
+    def _od(self, index: int, subindex: int = 0) -> int:
+        """A configuration object's value, cached (SDO writes update the cache; resets clear it)."""
+        key = (index, subindex)
+        value = self._od_cache.get(key)
+        if value is None:
+            obj = self.local.object_dictionary[index]
+            var = obj[subindex] if isinstance(obj, odlib.ODRecord) else obj
+            stored = self.local.data_store.get(index, {}).get(subindex)
+            value = var.decode_raw(stored) if stored is not None else var.default
+            self._od_cache[key] = value
+        return value
+
+    @property
+    def heartbeat_time(self) -> float:
+        return self._od(cia402.HEARTBEAT_PRODUCER_TIME) / 1000.0
+
+    @property
+    def interpolation_period(self) -> float:
+        value = self._od(cia402.INTERPOLATION_PERIOD, 1)
+        exponent = self._od(cia402.INTERPOLATION_PERIOD, 2)
+        return value * 10.0 ** exponent
+
+    @property
+    def mode(self) -> int:
+        return self._od(cia402.MODES_OF_OPERATION)
+
+    def statusword(self) -> int:
+        extra = 0
+        if self.state == State.OPERATION_ENABLED and self.mode == cia402.MODE_CSP:
+            extra |= cia402.SW_FOLLOWS_COMMAND
+            if abs(self.segment_end - self.q) < 1e-3 and abs(self.qd) < 1e-2:
+                extra |= cia402.SW_TARGET_REACHED
+            window = self._od(cia402.FOLLOWING_ERROR_WINDOW)
+            if window != 0xFFFFFFFF and abs(self.reference - self.q) * self._counts_per_rad > window:
+                extra |= cia402.SW_FOLLOWING_ERROR
+        if self.error_register:
+            extra |= cia402.SW_WARNING if self.state != State.FAULT else 0
+        return cia402.encode_statusword(self.state, extra=extra)
+
+    def _counts(self, q: float) -> int:
+        return int(round(self._zero + self._direction * q * self._counts_per_rad))
+
+    def actual_values(self) -> dict[int, int]:
+        # Plain float arithmetic (this runs for every drive at every SYNC); same as units.JointScaling.
+        permille = round(1000.0 * self._direction * self.torque / self._torque_scale)
+        return {
+            cia402.STATUSWORD: self.statusword(),
+            cia402.POSITION_ACTUAL: self._counts(self.q),
+            cia402.VELOCITY_ACTUAL: int(round(self._direction * self.qd * self._counts_per_rad)),
+            cia402.TORQUE_ACTUAL: max(-32768, min(32767, permille)),
+            cia402.MODES_OF_OPERATION_DISPLAY: self.mode,
+            cia402.CONTROLWORD: self.controlword,
+            cia402.TARGET_POSITION: self._counts(self.segment_end),
+            cia402.TORQUE_OFFSET: self.torque_offset,
+        }
+
+    def _on_sdo_read(self, index, subindex, od):
+        if index in MAPPABLE:
+            return self.actual_values()[index]
+        if index == 0x1001:
+            return self.error_register
+        return None
+
+    def _on_sdo_write(self, index, subindex, od, data):
+        value = od.decode_raw(data)
+        if index == cia402.CONTROLWORD:
+            self.apply_controlword(value)
+            return
+        elif index == cia402.MODES_OF_OPERATION:
+            if value != cia402.MODE_CSP:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # only CSP is simulated
+        elif 0x1600 <= index < 0x1600 + N_PDO or 0x1A00 <= index < 0x1A00 + N_PDO:
+            if subindex == 0:
+                self._check_mapping(index, value)
+        elif index == cia402.INTERPOLATION_PERIOD and subindex == 1 and value == 0:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)
+        self._od_cache[(index, subindex)] = value  # accepted: canopen stores it right after this
+
+    def _check_mapping(self, map_index: int, count: int) -> None:
+        if count > 8:
+            raise SdoAbortedError(ABORT_PDO_TOO_LONG)
+        bits = 0
+        for sub in range(1, count + 1):
+            entry = self.local.sdo[map_index][sub].raw
+            index, length = entry >> 16, entry & 0xFF
+            if index not in MAPPABLE or struct.calcsize(MAPPABLE[index][0]) * 8 != length:
+                raise SdoAbortedError(ABORT_CANNOT_MAP)
+            if map_index < 0x1A00 and index not in RPDO_WRITABLE:
+                raise SdoAbortedError(ABORT_CANNOT_MAP)
+            bits += length
+        if bits > 64:
+            raise SdoAbortedError(ABORT_PDO_TOO_LONG)
+
+    def _layout(self, comm_index: int, map_index: int) -> _PdoLayout | None:
+        cob_id = self.local.sdo[comm_index][1].raw
+        if cob_id & 0x80000000:
+            return None
+        entries = []
+        for sub in range(1, self.local.sdo[map_index][0].raw + 1):
+            index = self.local.sdo[map_index][sub].raw >> 16
+            entries.append((index, MAPPABLE[index][0]))
+        size = sum(struct.calcsize(fmt) for _, fmt in entries)
+        return _PdoLayout(cob_id & 0x7FF, entries, size)
+
+    def _build_pdo_layouts(self) -> None:
+        self.rpdo_layouts, self.tpdo_layouts = {}, []
+        for k in range(N_PDO):
+            rpdo = self._layout(0x1400 + k, 0x1600 + k)
+            if rpdo is not None:
+                self.rpdo_layouts[rpdo.cob_id] = rpdo
+            tpdo = self._layout(0x1800 + k, 0x1A00 + k)
+            if tpdo is not None and tpdo.entries:
+                self.tpdo_layouts.append(tpdo)
+
+    # -- NMT ----------------------------------------------------------------------------------
+    def on_nmt(self, command: int, send: Callable[[int, bytes], None]) -> None:
+        if command == NMT_START:
+            self._build_pdo_layouts()
+            self.nmt_state = NMT_OPERATIONAL
+        elif command == NMT_STOP:
+            self.nmt_state = NMT_STOPPED
+        elif command == NMT_ENTER_PRE_OPERATIONAL:
+            self.nmt_state = NMT_PRE_OPERATIONAL
+        elif command in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
+            self.boot(send, reset_application=command == NMT_RESET_NODE)
+
+    def boot(self, send: Callable[[int, bytes], None], reset_application: bool = False) -> None:
+        """Power-on / reset: communication objects back to defaults, boot-up message, PRE-OPERATIONAL."""
+        for index in list(self.local.data_store):
+            if 0x1000 <= index < 0x2000 or reset_application:
+                del self.local.data_store[index]
+        self._od_cache.clear()
+        self.rpdo_layouts, self.tpdo_layouts = {}, []
+        self.pending_target = None
+        if reset_application or self.state == State.NOT_READY_TO_SWITCH_ON:
+            self.state = State.SWITCH_ON_DISABLED  # self-test passed (transition 1)
+            self.error_register = 0
+        self.nmt_state = NMT_PRE_OPERATIONAL
+        send(0x700 + self.node_id, bytes([NMT_BOOTUP]))
+        self.next_heartbeat = time.monotonic()
+
+    # -- state machine ------------------------------------------------------------------------
+    def apply_controlword(self, controlword: int) -> None:
+        previous_state = self.state
+        self.state = cia402.next_state(self.state, controlword, self.controlword)
+        self.controlword = controlword
+        if self.state == State.OPERATION_ENABLED and previous_state != State.OPERATION_ENABLED:
+            # Enabling: hold where the arm is, whatever target was sent while disabled.
+            self.reference = self.segment_start = self.segment_end = self.q
+            self.pending_target = None
+        if self.state == State.QUICK_STOP_ACTIVE and previous_state != State.QUICK_STOP_ACTIVE:
+            self.quick_stop_velocity = self.qd
+        if previous_state == State.FAULT and self.state == State.SWITCH_ON_DISABLED:
+            self.error_register = 0
+
+    def inject_fault(self, code: int, send: Callable[[int, bytes], None]) -> None:
+        """A drive fault: fault reaction (power stage off, brake), FAULT, EMCY with `code`."""
+        self.state = State.FAULT_REACTION_ACTIVE
+        self._brake()
+        self.state = State.FAULT
+        self.error_register |= 0x01 | (0x02 if (code >> 12) == 0x2 else 0) | (0x10 if (code >> 12) == 0x8 else 0)
+        self.last_emcy_code = code
+        send(0x80 + self.node_id, emcy.encode(code, self.error_register))
+
+    def _brake(self) -> None:
+        self.qd = 0.0
+        self.torque = 0.0
+        self.reference = self.segment_start = self.segment_end = self.q
+
+    # -- cyclic ---------------------------------------------------------------------------------
+    def on_rpdo(self, cob_id: int, data: bytes) -> bool:
+        """Store an RPDO's values; False if its length does not match the mapping (ignored)."""
+        layout = self.rpdo_layouts.get(cob_id)
+        if layout is None or self.nmt_state != NMT_OPERATIONAL:
+            return False
+        if len(data) != layout.size:
+            return False
+        offset = 0
+        for index, fmt in layout.entries:
+            value, = struct.unpack_from(fmt, data, offset)
+            offset += struct.calcsize(fmt)
+            if index == cia402.CONTROLWORD:
+                self.apply_controlword(value)
+            elif index == cia402.TARGET_POSITION:
+                self.pending_target = value  # counts
+            elif index == cia402.TORQUE_OFFSET:
+                self.torque_offset = value
+        self.rpdo_count += 1
+        return True
+
+    def on_sync(self, now: float, send: Callable[[int, bytes], None]) -> None:
+        if self.nmt_state != NMT_OPERATIONAL:
+            self.last_sync_time = now
+            return
+        period = self.interpolation_period
+        dt = period if self.last_sync_time is None else min(max(now - self.last_sync_time, 0.0), MAX_CATCH_UP_S)
+        self.last_sync_time = now
+        self.sync_count += 1
+        self._integrate(dt, period)
+        # Latch the newest target: it is reached linearly over the next interpolation period.
+        if self.pending_target is not None and self.state == State.OPERATION_ENABLED:
+            self.segment_start = self.reference
+            self.segment_end = self._direction * (self.pending_target - self._zero) / self._counts_per_rad
+            self.segment_elapsed = 0.0
+        self.pending_target = None
+        if self.state == State.QUICK_STOP_ACTIVE and self.quick_stop_velocity == 0.0 and abs(self.qd) < 1e-3:
+            self.state = State.SWITCH_ON_DISABLED  # quick stop option 2: stopped, then switch on disabled
+            self._brake()
+        if not self.tpdos_frozen:
+            values = self.actual_values()
+            for layout in self.tpdo_layouts:
+                send(layout.cob_id, b"".join(struct.pack(fmt, values[index]) for index, fmt in layout.entries))
+
+    def _integrate(self, dt: float, period: float) -> None:
+        if self.state not in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
+            self._brake()
+            return
+        m = self.motor
+        steps = max(1, round(dt * INTERNAL_RATE_HZ))
+        h = dt / steps
+        kp, kd, inertia, limit = m.stiffness, m.damping_gain, m.inertia, m.torque_limit
+        gravity, friction = m.gravity_torque, m.viscous_friction
+        feedforward = self._direction * self.torque_offset * self._torque_scale / 1000.0
+        deceleration = max(self._od(cia402.QUICK_STOP_DECELERATION) / self._counts_per_rad, 1.0)
+        q, qd, torque = self.q, self.qd, self.torque
+        quick_stop = self.state == State.QUICK_STOP_ACTIVE
+        for _ in range(steps):
+            if quick_stop:
+                # The drive's own stop ramp; the master's targets are ignored.
+                v = self.quick_stop_velocity
+                dv = math.copysign(min(abs(v), deceleration * h), v)
+                self.quick_stop_velocity = v - dv
+                self.reference += (v - dv / 2) * h
+                velocity_reference, ff = self.quick_stop_velocity, 0.0
+            else:
+                self.segment_elapsed += h
+                fraction = min(self.segment_elapsed / period, 1.0)
+                self.reference = self.segment_start + fraction * (self.segment_end - self.segment_start)
+                velocity_reference = (self.segment_end - self.segment_start) / period if fraction < 1.0 else 0.0
+                ff = feedforward
+            torque = kp * (self.reference - q) + kd * (velocity_reference - qd) + ff
+            torque = min(max(torque, -limit), limit)
+            qdd = (torque - friction * qd + gravity * math.cos(q)) / inertia
+            qd += qdd * h
+            q += qd * h
+        self.q, self.qd, self.torque = q, qd, torque
+
+
+class FastVirtualBus(VirtualBus):
+    """python-can's virtual bus without its per-receiver deepcopy (about 60 us a frame here, which
+    alone would eat a core at 1 kHz): one fresh Message per send, shared by all receivers, who must
+    treat it as read-only. Interoperates with plain VirtualBus instances on the same channel."""
+
+    def send(self, msg, timeout=None):
+        self._check_if_open()
+        copy = can.Message(timestamp=time.time(), arbitration_id=msg.arbitration_id,
+                           is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                           is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytes(msg.data),
+                           channel=self.channel_id, is_rx=True)
+        all_sent = True
+        for bus_queue in self.channel:
+            if bus_queue is self.queue and not self.receive_own_messages:
+                continue
+            try:
+                bus_queue.put(copy, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+
+class FaultableVirtualBus(FastVirtualBus):
+    """A virtual bus whose sends can be made to fail (bus error injection for the master's side)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.failures_left = 0
+
+    def fail_sends(self, count: int = 1) -> None:
+        self.failures_left = count
+
+    def send(self, msg, timeout=None):
+        if self.failures_left > 0:
+            self.failures_left -= 1
+            raise can.CanOperationError("injected send failure (bus error)")
+        super().send(msg, timeout)
+
+
+class SimulatedDriveSet:
+    """All simulated drives of one bus: one receive thread, one heartbeat thread."""
+
+    def __init__(self, drives: Sequence[SimulatedDrive], channel: str, interface: str = "virtual"):
+        if interface != "virtual":
+            raise ValueError("simulated drives run on python-can's 'virtual' interface only")
+        self.drives = {drive.node_id: drive for drive in drives}
+        if len(self.drives) != len(drives):
+            raise ValueError("duplicate node ids among the simulated drives")
+        self.bus = FastVirtualBus(channel=channel)
+        self.network = canopen.Network(self.bus)
+        for drive in drives:
+            self.network.add_node(drive.local)
+            # NMT and heartbeat are ours (for fault injection); canopen keeps only the SDO server.
+            self.network.unsubscribe(0, drive.local.nmt.on_command)
+            drive.local._write_callbacks.remove(drive.local.nmt.on_write)
+        self.rpdo_owner: dict[int, SimulatedDrive] = {}
+        self.send_lock = threading.Lock()
+        self.ignored_frames = 0
+        self.bad_frames = 0
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._receive_loop, name="sim-drives-rx", daemon=True),
+                         threading.Thread(target=self._heartbeat_loop, name="sim-drives-hb", daemon=True)]
+
+    @classmethod
+    def from_parameters(cls, params: dict, scaling: JointScaling, motors: Sequence[MotorModel],
+                        node_ids: Sequence[int] | None = None, initial_positions: Sequence[float] | None = None,
+                        channel: str | None = None) -> "SimulatedDriveSet":
+        ids = list(node_ids if node_ids is not None else params["node_ids"])
+        initial = list(initial_positions if initial_positions is not None else [0.0] * len(ids))
+        drives = [SimulatedDrive(node_id, scaling.joint(k), motors[k], initial[k]) for k, node_id in enumerate(ids)]
+        return cls(drives, channel or params["channel"])
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        message = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+        with self.send_lock:
+            try:
+                self.bus.send(message)
+            except can.CanError:
+                pass  # a drive cannot do anything about its bus; the master sees the silence
+
+    def start(self) -> "SimulatedDriveSet":
+        """Power on: every drive boots (boot-up message) and the threads start."""
+        for thread in self._threads:
+            thread.start()
+        for drive in self.drives.values():
+            with drive.lock:
+                drive.boot(self.send)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            if thread.is_alive():
+                thread.join(timeout=1.0)
+        self.bus.shutdown()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # -- fault injection ------------------------------------------------------------------------
+    def inject_fault(self, node_id: int, code: int = 0x2310) -> None:
+        drive = self.drives[node_id]
+        with drive.lock:
+            drive.inject_fault(code, self.send)
+
+    def set_heartbeat(self, node_id: int, enabled: bool) -> None:
+        self.drives[node_id].heartbeat_enabled = enabled
+
+    def freeze_tpdos(self, node_id: int, frozen: bool = True) -> None:
+        self.drives[node_id].tpdos_frozen = frozen
+
+    # -- threads --------------------------------------------------------------------------------
+    def _receive_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                message = self.bus.recv(timeout=0.05)
+            except can.CanError:
+                continue
+            if message is None:
+                continue
+            try:
+                self._dispatch(message)
+            except Exception:  # a malformed frame must never stop the drives
+                self.bad_frames += 1
+
+    def _dispatch(self, message: can.Message) -> None:
+        cob_id, data = message.arbitration_id, bytes(message.data)
+        if message.is_extended_id or message.is_remote_frame or message.is_error_frame:
+            self.ignored_frames += 1
+            return
+        if cob_id == SYNC_COB_ID:
+            now = time.monotonic()
+            for drive in self.drives.values():
+                with drive.lock:
+                    drive.on_sync(now, self.send)
+            return
+        if cob_id == 0x000:
+            if len(data) != 2:
+                self.bad_frames += 1
+                return
+            command, target = data[0], data[1]
+            for drive in self.drives.values():
+                if target in (0, drive.node_id):
+                    with drive.lock:
+                        drive.on_nmt(command, self.send)
+            return
+        node_id = cob_id & 0x7F
+        if cob_id - node_id == 0x600 and node_id in self.drives:
+            if not data:
+                self.bad_frames += 1
+                return
+            with self.drives[node_id].lock:
+                self.network.notify(cob_id, bytearray(data), message.timestamp)
+            return
+        for drive in self.drives.values():
+            if cob_id in drive.rpdo_layouts:
+                with drive.lock:
+                    if not drive.on_rpdo(cob_id, data):
+                        self.bad_frames += 1
+                return
+        self.ignored_frames += 1
+
+    def _heartbeat_loop(self) -> None:
+        while not self._stop.wait(0.002):
+            now = time.monotonic()
+            for drive in self.drives.values():
+                period = drive.heartbeat_time
+                if period <= 0 or not drive.heartbeat_enabled or drive.nmt_state == NMT_BOOTUP:
+                    continue
+                if now >= drive.next_heartbeat:
+                    drive.next_heartbeat = max(drive.next_heartbeat + period, now)
+                    self.send(0x700 + drive.node_id, bytes([drive.nmt_state]))
+
+
+def send_garbage(bus: can.BusABC, count: int, rng, avoid: Iterable[int] = (), interval: float = 0.0) -> int:
+    """Send `count` random standard frames (random id outside `avoid`, random length and data)."""
+    avoid = set(avoid)
+    sent = 0
+    while sent < count:
+        cob_id = int(rng.integers(0, 0x800))
+        if cob_id in avoid:
+            continue
+        length = int(rng.integers(0, 9))
+        data = bytes(rng.integers(0, 256, size=length, dtype=int).tolist())
+        bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+        sent += 1
+        if interval:
+            time.sleep(interval)
+    return sent

@@ -1,0 +1,445 @@
+"""Node `kinematics`: IK/FK services, pose analysis and the TCP pose of the measured joints.
+
+Services (relative names): solve_ik, solve_fk (par4_msgs/SolveIK, SolveFK), solve_ik_batch,
+solve_fk_batch (flat arrays), analyze_pose. Subscribes joint_states (sensor_msgs/JointState),
+publishes tcp_pose (geometry_msgs/PoseStamped, frame par4_base, the JointState's stamp).
+Parameters: geometry.* and limits.* of config/par4.yaml (plus joint_names, base_frame, tool_frame);
+updates are validated by building a new model, and a rejected update keeps the last good one.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import threading
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+
+from par4_msgs.srv import AnalyzePose, SolveFK, SolveFKBatch, SolveIK, SolveIKBatch
+
+from ..codes import Code
+from ..config import ConfigError, flatten, load_parameters, unflatten
+from ..kinematics import Par4Kinematics, describe
+from ..model import Par4Model
+from .common import declare_config_parameters, error_code, nested_parameters, run_node
+
+NODE_NAME = "kinematics"
+MODEL_PREFIXES = ("geometry.", "limits.", "joint_names", "base_frame", "tool_frame")
+# A quaternion counts as unit, and as a pure yaw, within these tolerances.
+UNIT_TOLERANCE = 1e-6
+TILT_TOLERANCE = 1e-6
+
+RANGES = {
+    "geometry.base_radius": (1e-3, 10.0),
+    "geometry.arm_length": (1e-3, 10.0),
+    "geometry.forearm_length": (1e-3, 10.0),
+    "geometry.forearm_spacing": (1e-3, 10.0),
+    "geometry.plate_rod_length": (1e-3, 10.0),
+    "geometry.plate_half_width": (1e-3, 10.0),
+    "geometry.amplification": (0.1, 20.0),
+    "geometry.max_plate_angle": (0.01, 1.5),
+    "limits.joint_position_min": (-math.pi, math.pi),
+    "limits.joint_position_max": (-math.pi, math.pi),
+    "limits.joint_velocity_max": (1e-3, 1e4),
+    "limits.joint_acceleration_max": (1e-3, 1e7),
+    "limits.internal_singularity_threshold": (0.0, 0.99),
+    "limits.jacobian_condition_max": (1.0, 1e12),
+    "max_batch_poses": (1, 10_000_000),
+    "tcp_pose_warn_period": (0.0, 3600.0),
+}
+DESCRIPTIONS = {
+    "geometry.base_radius": "R, m: base centre to each motor pivot",
+    "geometry.arm_length": "L, m: pivot to elbow",
+    "geometry.forearm_length": "l, m: parallelogram rod length",
+    "geometry.forearm_spacing": "f, m: distance between the two rods of a forearm",
+    "geometry.plate_rod_length": "h, m: rods joining the two plate halves",
+    "geometry.plate_half_width": "a, m: half of B0B1 and B2B3",
+    "geometry.amplification": "rho: tool yaw phi = rho * theta",
+    "geometry.max_plate_angle": "rad: |theta| limit of the plate rods",
+    "geometry.tool_offset": "t, m: TCP = D + t, on half 1",
+    "limits.joint_position_min": "rad: lowest joint angle (arm raised)",
+    "limits.joint_position_max": "rad: highest joint angle (arm lowered)",
+    "limits.joint_velocity_max": "rad/s at the arm",
+    "limits.joint_acceleration_max": "rad/s^2 at the arm",
+    "limits.internal_singularity_threshold": "minimum normalised D_ijk margin of a usable pose",
+    "limits.jacobian_condition_max": "J_x, J_q condition numbers above this count as singular",
+    "joint_names": "the four joint names, chains 0..3",
+    "base_frame": "frame of every pose (an empty frame_id means this one)",
+    "tool_frame": "frame name of the TCP",
+    "max_batch_poses": "largest batch a service accepts (poses or joint sets)",
+    "tcp_pose_warn_period": "s between repeated warnings about bad joint_states",
+}
+
+
+def yaw_quaternion(phi: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by phi about z."""
+    return 0.0, 0.0, math.sin(phi / 2), math.cos(phi / 2)
+
+
+class KinematicsNode(Node):
+    def __init__(self, **kwargs: Any):
+        super().__init__(NODE_NAME, **kwargs)
+        file_params = load_parameters()
+        model_params = {key: file_params[key] for key in ("joint_names", "base_frame", "tool_frame",
+                                                          "geometry", "limits") if key in file_params}
+        model_params["max_batch_poses"] = 1_000_000
+        model_params["tcp_pose_warn_period"] = 5.0
+        declare_config_parameters(self, model_params, ranges=RANGES, descriptions=DESCRIPTIONS)
+        self._dynamics_params = file_params  # the dynamics section is read from the config file
+        self._lock = threading.Lock()
+        self._dynamics = None
+        self._dynamics_error = ""
+        self._last_pose = None
+        # The parameters may come from a params file or the command line: validate them as a whole.
+        try:
+            self._install(Par4Model.from_parameters(nested_parameters(self, MODEL_PREFIXES)))
+        except ConfigError as error:
+            raise SystemExit(f"kinematics: invalid parameters: {error}") from error
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        services = ReentrantCallbackGroup()
+        self.create_service(SolveIK, "solve_ik", self._solve_ik, callback_group=services)
+        self.create_service(SolveFK, "solve_fk", self._solve_fk, callback_group=services)
+        self.create_service(SolveIKBatch, "solve_ik_batch", self._solve_ik_batch, callback_group=services)
+        self.create_service(SolveFKBatch, "solve_fk_batch", self._solve_fk_batch, callback_group=services)
+        self.create_service(AnalyzePose, "analyze_pose", self._analyze_pose, callback_group=services)
+        self._tcp_pub = self.create_publisher(PoseStamped, "tcp_pose", QoSProfile(depth=10))
+        self.create_subscription(JointState, "joint_states", self._on_joint_states, qos_profile_sensor_data,
+                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self.get_logger().info("kinematics ready (solve_ik, solve_fk, solve_ik_batch, solve_fk_batch, "
+                               "analyze_pose; joint_states -> tcp_pose)")
+
+    # ------------------------------------------------------------------------------ parameters
+    def _install(self, model: Par4Model) -> None:
+        kin = Par4Kinematics(model)
+        kin._fit()  # build the FK start fit now, not on the first request
+        with self._lock:
+            self.model, self.kin = model, kin
+            self._dynamics, self._dynamics_error = None, ""
+            self._last_pose = None
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        updates = {p.name: p.value for p in parameters}
+        if not any(name.startswith(MODEL_PREFIXES) for name in updates):
+            return SetParametersResult(successful=True)
+        flat = flatten(nested_parameters(self, MODEL_PREFIXES))
+        for name, value in updates.items():
+            if name.startswith(MODEL_PREFIXES):
+                flat[name] = list(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") else value
+        try:
+            model = Par4Model.from_parameters(unflatten(flat))
+        except (ConfigError, TypeError, ValueError) as error:
+            return SetParametersResult(successful=False, reason=f"rejected, keeping the last good model: {error}")
+        self._install(model)
+        self.get_logger().info(f"model updated: {', '.join(sorted(updates))}")
+        return SetParametersResult(successful=True)
+
+    def _max_batch(self) -> int:
+        return int(self.get_parameter("max_batch_poses").value)
+
+    # ------------------------------------------------------------------------------ pose parsing
+    def _pose_to_x(self, pose_stamped: PoseStamped, model: Par4Model):
+        """(x, y, z, phi) of a PoseStamped, or (None, code, message)."""
+        frame = pose_stamped.header.frame_id
+        if frame not in ("", model.base_frame):
+            return None, Code.FRAME, f"unknown frame_id '{frame}' (only '{model.base_frame}' or empty)"
+        p, o = pose_stamped.pose.position, pose_stamped.pose.orientation
+        values = (p.x, p.y, p.z, o.x, o.y, o.z, o.w)
+        if not all(math.isfinite(v) for v in values):
+            return None, Code.INVALID_INPUT, "pose contains NaN or infinity"
+        norm = math.sqrt(o.x * o.x + o.y * o.y + o.z * o.z + o.w * o.w)
+        if abs(norm - 1.0) > UNIT_TOLERANCE:
+            return None, Code.INVALID_INPUT, f"orientation quaternion is not unit (norm {norm:.9g})"
+        if math.hypot(o.x, o.y) > TILT_TOLERANCE:
+            return None, Code.TILTED_ORIENTATION, ("orientation tilts the tool (quaternion x, y = "
+                                                   f"{o.x:.3g}, {o.y:.3g}); a Par4 only yaws about z")
+        return (p.x, p.y, p.z, 2.0 * math.atan2(o.z, o.w)), Code.SUCCESS, ""
+
+    def _joints_from_state(self, state: JointState, model: Par4Model):
+        """q in chain order from a JointState (names empty or any order of the joint names)."""
+        positions = list(state.position)
+        names = list(state.name)
+        if not names:
+            if len(positions) != 4:
+                return None, f"expected 4 positions, got {len(positions)}"
+            q = positions
+        else:
+            if len(names) != len(positions):
+                return None, f"{len(names)} names but {len(positions)} positions"
+            index = {name: k for k, name in enumerate(names)}
+            missing = [name for name in model.joint_names if name not in index]
+            if missing:
+                return None, f"missing joints {missing} (names given: {names})"
+            if len(index) != len(names):
+                return None, "duplicate joint names"
+            q = [positions[index[name]] for name in model.joint_names]
+        if not all(math.isfinite(v) for v in q):
+            return None, "joint positions contain NaN or infinity"
+        return q, ""
+
+    @staticmethod
+    def _ik_message(kin: Par4Kinematics, X, q, code: int, margin: float) -> str:
+        if code == Code.SUCCESS:
+            return ""
+        if code == Code.OUT_OF_ROTATION_RANGE:
+            return f"|yaw| = {abs(X[3]):.6g} rad beyond the plate range {kin.max_yaw:.6g} rad"
+        if code == Code.JOINT_LIMITS:
+            bad = [f"q_{i} = {v:.4g}" for i, v in enumerate(q) if not kin.q_min <= v <= kin.q_max]
+            return f"joint limits [{kin.q_min:.4g}, {kin.q_max:.4g}] rad exceeded: {', '.join(bad)}"
+        if code == Code.SINGULAR:
+            return (f"singular: internal-singularity margin {margin:.4g} (threshold {kin.margin_threshold:.4g}) "
+                    f"or J_x/J_q condition above {kin.condition_max:.4g}")
+        return describe(code)
+
+    # ------------------------------------------------------------------------------ services
+    def _solve_ik(self, request, response):
+        with self._lock:
+            model, kin = self.model, self.kin
+        poses = list(request.poses)
+        if len(poses) > self._max_batch():
+            response.codes = [error_code(Code.INVALID_INPUT, f"{len(poses)} poses exceed max_batch_poses")] * len(poses)
+            response.solutions = [JointState() for _ in poses]
+            return response
+        rows, slots, codes = [], [], [None] * len(poses)
+        for k, pose in enumerate(poses):
+            X, code, message = self._pose_to_x(pose, model)
+            if X is None:
+                codes[k] = error_code(code, message)
+            else:
+                rows.append(X)
+                slots.append(k)
+        solutions = [JointState(name=list(model.joint_names)) for _ in poses]
+        if rows:
+            X = np.array(rows, dtype=float)
+            ik = kin.inverse(X)
+            for row, k in enumerate(slots):
+                code = int(ik.code[row])
+                codes[k] = error_code(code, self._ik_message(kin, X[row], ik.q[row], code, float(ik.margin[row])))
+                if code == Code.SUCCESS:
+                    solutions[k].position = ik.q[row].tolist()
+        for k, pose in enumerate(poses):
+            solutions[k].header.stamp = pose.header.stamp
+        response.solutions = solutions
+        response.codes = codes
+        return response
+
+    def _solve_fk(self, request, response):
+        with self._lock:
+            model, kin = self.model, self.kin
+        states = list(request.joint_states)
+        poses = [PoseStamped() for _ in states]
+        codes = [None] * len(states)
+        if len(states) > self._max_batch():
+            response.poses = poses
+            response.codes = [error_code(Code.INVALID_INPUT, f"{len(states)} joint sets exceed max_batch_poses")] \
+                * len(states)
+            return response
+        rows, slots = [], []
+        for k, state in enumerate(states):
+            q, message = self._joints_from_state(state, model)
+            if q is None:
+                codes[k] = error_code(Code.INVALID_INPUT, message)
+            else:
+                rows.append(q)
+                slots.append(k)
+        if rows:
+            q = np.array(rows, dtype=float)
+            fk = kin.forward(q) if len(rows) > 1 else kin.forward(q[0])
+            X = np.atleast_2d(fk.X)
+            fk_codes = np.atleast_1d(fk.code)
+            for row, k in enumerate(slots):
+                code = int(fk_codes[row])
+                message = describe(code)
+                if code == Code.JOINT_LIMITS:
+                    message = self._ik_message(kin, X[row], q[row], code, math.nan)
+                codes[k] = error_code(code, message)
+                self._fill_pose(poses[k], X[row], states[k].header.stamp, model)
+        for k, state in enumerate(states):
+            if codes[k].val == Code.INVALID_INPUT:
+                self._fill_pose(poses[k], [math.nan] * 4, state.header.stamp, model)
+        response.poses = poses
+        response.codes = codes
+        return response
+
+    @staticmethod
+    def _fill_pose(pose: PoseStamped, X, stamp, model: Par4Model) -> None:
+        pose.header.frame_id = model.base_frame
+        pose.header.stamp = stamp
+        pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = (float(v) for v in X[:3])
+        o = pose.pose.orientation
+        o.x, o.y, o.z, o.w = yaw_quaternion(float(X[3])) if math.isfinite(X[3]) else (math.nan,) * 4
+
+    def _solve_ik_batch(self, request, response):
+        with self._lock:
+            kin = self.kin
+        flat = np.asarray(request.poses, dtype=float)
+        if flat.size % 4:
+            response.status = error_code(Code.INVALID_INPUT, f"poses has length {flat.size}, not a multiple of 4")
+            return response
+        n = flat.size // 4
+        if n > self._max_batch():
+            response.status = error_code(Code.INVALID_INPUT, f"{n} poses exceed max_batch_poses")
+            return response
+        ik = kin.inverse(flat.reshape(n, 4))
+        q = np.where((ik.code == Code.SUCCESS)[:, None], ik.q, np.nan)
+        response.joint_positions = q.ravel()
+        response.codes = ik.code.astype(np.int32)
+        response.status = self._batch_status(ik.code, "poses")
+        return response
+
+    def _solve_fk_batch(self, request, response):
+        with self._lock:
+            kin = self.kin
+        flat = np.asarray(request.joint_positions, dtype=float)
+        if flat.size % 4:
+            response.status = error_code(Code.INVALID_INPUT,
+                                         f"joint_positions has length {flat.size}, not a multiple of 4")
+            return response
+        n = flat.size // 4
+        if n > self._max_batch():
+            response.status = error_code(Code.INVALID_INPUT, f"{n} joint sets exceed max_batch_poses")
+            return response
+        fk = kin.forward(flat.reshape(n, 4))
+        X = np.where((fk.code == Code.SUCCESS)[:, None], fk.X, np.nan)
+        response.poses = X.ravel()
+        response.codes = fk.code.astype(np.int32)
+        response.status = self._batch_status(fk.code, "joint sets")
+        return response
+
+    @staticmethod
+    def _batch_status(codes: np.ndarray, what: str):
+        failed = np.flatnonzero(codes != Code.SUCCESS)
+        if failed.size == 0:
+            return error_code(Code.SUCCESS)
+        first = int(failed[0])
+        code = int(codes[first])
+        return error_code(code, f"{failed.size} of {codes.size} {what} not solved "
+                                f"(first: index {first}, {Code(code).name})")
+
+    def _analyze_pose(self, request, response):
+        with self._lock:
+            model, kin = self.model, self.kin
+        response.internal_singularity_threshold = kin.margin_threshold
+        joints = list(request.joint_positions)
+        if joints:
+            if len(joints) != 4:
+                response.code = error_code(Code.INVALID_INPUT, f"joint_positions: expected 4 values, got {len(joints)}")
+                return response
+            if not all(math.isfinite(v) for v in joints):
+                response.code = error_code(Code.INVALID_INPUT, "joint_positions contain NaN or infinity")
+                return response
+            analysis = kin.analyze(q=np.array(joints))
+        else:
+            X, code, message = self._pose_to_x(request.pose, model)
+            if X is None:
+                response.code = error_code(code, message)
+                return response
+            analysis = kin.analyze(X=np.array(X))
+        tv, ta = request.tool_velocity, request.tool_acceleration
+        Xd = np.array([tv.linear.x, tv.linear.y, tv.linear.z, tv.angular.z])
+        Xdd = np.array([ta.linear.x, ta.linear.y, ta.linear.z, ta.angular.z])
+        twist_values = [tv.angular.x, tv.angular.y, ta.angular.x, ta.angular.y]
+        if not (np.isfinite(Xd).all() and np.isfinite(Xdd).all() and all(math.isfinite(v) for v in twist_values)):
+            response.code = error_code(Code.INVALID_INPUT, "tool_velocity/tool_acceleration contain NaN or infinity")
+            return response
+        if any(abs(v) > 0 for v in twist_values):
+            response.code = error_code(Code.TILTED_ORIENTATION,
+                                       "tool_velocity/tool_acceleration rotate about x or y; a Par4 only yaws")
+            return response
+        code, message = analysis.code, self._ik_message(kin, analysis.X, analysis.q, analysis.code, analysis.margin)
+        if not (np.isfinite(analysis.X).all() and np.isfinite(analysis.q).all()):
+            response.code = error_code(code, message)
+            return response
+        p = response.pose
+        p.position.x, p.position.y, p.position.z = (float(v) for v in analysis.X[:3])
+        p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = yaw_quaternion(float(analysis.X[3]))
+        response.joint_positions = analysis.q.tolist()
+        response.jacobian_x = analysis.jacobian_x.ravel().tolist()
+        response.jacobian_q = analysis.jacobian_q.tolist()
+        response.jacobian = analysis.jacobian.ravel().tolist()
+        response.condition_jx = analysis.condition_jx
+        response.condition_jq = analysis.condition_jq
+        response.condition_jacobian = analysis.condition_jacobian
+        response.internal_singularity_margin = analysis.margin
+        response.usable = analysis.usable
+        if analysis.usable:
+            response.joint_velocities = kin.joint_velocities(analysis.X, analysis.q, Xd).tolist()
+            response.joint_accelerations = kin.joint_accelerations(analysis.X, analysis.q, Xd, Xdd).tolist()
+        if request.compute_dynamics:
+            code, message = self._fill_dynamics(response, analysis, Xd, Xdd, code, message)
+        response.code = error_code(code, message)
+        return response
+
+    def _fill_dynamics(self, response, analysis, Xd, Xdd, code, message):
+        dynamics, error = self._get_dynamics()
+        if dynamics is None:
+            return Code.INVALID_INPUT, f"compute_dynamics requested but the dynamic model is unavailable: {error}"
+        if not analysis.usable:
+            return code, (message + "; " if message else "") + "no torques at a singular pose"
+        try:
+            breakdown = dynamics.torques(analysis.X[None], Xd[None], Xdd[None])
+        except Exception as exc:  # the node must answer whatever the dynamics raises
+            return Code.INVALID_INPUT, f"dynamic model failed: {exc}"
+        total = np.asarray(breakdown.total)[0]
+        if not np.isfinite(total).all():
+            return (int(np.asarray(breakdown.code)[0]) if hasattr(breakdown, "code") else Code.SINGULAR,
+                    "dynamic model gave no torques for this pose")
+        response.joint_torques = total.tolist()
+        names = list(breakdown.contributions)
+        response.contribution_names = names
+        response.contributions = [float(v) for name in names for v in np.asarray(breakdown.contributions[name])[0]]
+        limits = np.asarray(dynamics.torque_limits, dtype=float)
+        over = np.flatnonzero(np.abs(total) > limits)
+        if over.size and code == Code.SUCCESS:
+            worst = int(over[np.argmax(np.abs(total[over]) / limits[over])])
+            return Code.TORQUE_LIMITS, (f"motor {worst} needs {total[worst]:.4g} N m, limit {limits[worst]:.4g} N m")
+        return code, message
+
+    def _get_dynamics(self):
+        with self._lock:
+            if self._dynamics is None and not self._dynamics_error:
+                try:
+                    from ..dynamics import DynamicParameters, Par4Dynamics
+
+                    self._dynamics = Par4Dynamics(self.model, DynamicParameters.from_parameters(self._dynamics_params),
+                                                  kinematics=self.kin)
+                except Exception as exc:  # missing module or bad dynamics section: say so, keep serving
+                    self._dynamics_error = f"{type(exc).__name__}: {exc}"
+            return self._dynamics, self._dynamics_error
+
+    # ------------------------------------------------------------------------------ tcp_pose
+    def _on_joint_states(self, msg: JointState) -> None:
+        with self._lock:
+            model, kin, last = self.model, self.kin, self._last_pose
+        period = float(self.get_parameter("tcp_pose_warn_period").value)
+        q, message = self._joints_from_state(msg, model)
+        if q is None:
+            self.get_logger().warn(f"joint_states skipped: {message}", throttle_duration_sec=period)
+            return
+        fk = kin.forward(np.array(q), X_guess=last)
+        if not np.isfinite(fk.X).all():
+            self.get_logger().warn(f"joint_states skipped: no pose for q = {np.round(q, 4).tolist()} "
+                                   f"({Code(int(fk.code)).name})", throttle_duration_sec=period)
+            with self._lock:
+                self._last_pose = None
+            return
+        with self._lock:
+            if self.kin is kin:
+                self._last_pose = fk.X
+        pose = PoseStamped()
+        self._fill_pose(pose, fk.X, msg.header.stamp, model)
+        self._tcp_pub.publish(pose)
+
+
+def main(args=None) -> int:
+    return run_node(KinematicsNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
