@@ -38,7 +38,7 @@ class JointPlan:
     qd: np.ndarray                     # (N, 4) rad/s
     qdd: np.ndarray                    # (N, 4) rad/s^2
     torques: np.ndarray                # (N, 4) N m
-    margin: np.ndarray                 # (N,) internal-singularity margin
+    margin: np.ndarray                 # (N,) internal-singularity margin (NaN where no IK)
     torque_limits: np.ndarray          # (4,)
     code: Code = Code.SUCCESS
     message: str = ""
@@ -116,10 +116,8 @@ class MotionChecker:
             samples = trajectory.sample(self.period)
         breakdown = self.dynamics.torques(samples.X, samples.Xd, samples.Xdd)
         q, qd, qdd = breakdown.q, breakdown.qd, breakdown.qdd
-        margin = np.full(len(samples), np.nan)
-        ok_rows = np.all(np.isfinite(q), axis=1)
-        if ok_rows.any():
-            margin[ok_rows] = self.kinematics.internal_margin(samples.X[ok_rows], q[ok_rows])
+        # The torques come with q but not the singularity margin; the IK alone is cheap and gives it.
+        margin = np.asarray(self.kinematics.inverse(samples.X).margin, dtype=float)
         plan = JointPlan(trajectory, samples, q, qd, qdd, breakdown.total, margin, self.torque_limits)
         codes = np.asarray(breakdown.code)
         bad = np.flatnonzero(codes != int(Code.SUCCESS))

@@ -572,17 +572,16 @@ def _arch_choice(rise: float, fall: float, top: float, distance: float, yaw_time
         if found is None:
             return None
         s_time = found[0]
-    best = None
+    # Crossing while still accelerating saves the jerk ramp to zero and was never slower in a sweep of
+    # limits and clearances; the non-accelerating crossing is the fallback when it does not fit.
     for use_acceleration in (True, False):
         vertical = _crossings(rise, fall, top, trans, z_limits, use_acceleration)
-        if vertical is None:
-            continue
-        crossing, (t1, t2a, t2b, t3) = vertical
-        total = t1 + max(t2a + t2b, s_time, yaw_time) + t3
-        if best is None or total < best.total:
-            best = _ArchChoice(total, 1.0 if split is None else split, use_acceleration, crossing,
+        if vertical is not None:
+            crossing, (t1, t2a, t2b, t3) = vertical
+            total = t1 + max(t2a + t2b, s_time, yaw_time) + t3
+            return _ArchChoice(total, 1.0 if split is None else split, use_acceleration, crossing,
                                tuple(z_limits), tuple(s_limits))
-    return best
+    return None
 
 
 @lru_cache(maxsize=256)
@@ -603,14 +602,14 @@ def _best_arch(rise: float, fall: float, top: float, distance: float, yaw_time: 
             choices[k] = _arch_choice(rise, fall, top, distance, yaw_time, trans_a, 1.0, k)
         return math.inf if choices[k] is None else choices[k].total
 
-    grid = np.linspace(0.05, 0.95, 10)
+    grid = np.linspace(0.05, 0.95, 8)
     k0 = float(min(grid, key=total))
     if math.isinf(total(k0)):
         raise PlanningError(Code.PLANNING_FAILED, "no arch stays within the lift height at these limits")
-    lo, hi = max(0.01, k0 - 0.1), min(0.99, k0 + 0.1)
+    lo, hi = max(0.01, k0 - 0.13), min(0.99, k0 + 0.13)
     ratio = (math.sqrt(5) - 1) / 2
     c, d = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
-    for _ in range(12):
+    for _ in range(10):
         if total(c) < total(d):
             hi, d = d, c
             c = hi - ratio * (hi - lo)

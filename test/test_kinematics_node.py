@@ -373,3 +373,37 @@ def test_fuzz_every_request_gets_a_code(setup):
     assert answered >= 10_000
     good = ask("solve_ik", SolveIK.Request(poses=[pose(0, 0, -0.9)]))
     assert good.codes[0].val == ErrorCode.SUCCESS
+
+
+@pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
+def test_node_process_exits_cleanly_on_signals(ros, signal_name, tmp_path):
+    """`python -m par4_ros.nodes.kinematics_node` serves, then exits with code 0 on SIGINT and SIGTERM."""
+    import os
+    import pathlib
+    import signal
+    import sys
+
+    from rclpy.executors import SingleThreadedExecutor
+
+    from par4_msgs.srv import SolveIK
+
+    from par4_ros.processes import ManagedProcess, ros_args
+
+    namespace = f"/kin_proc_{os.getpid()}_{next(_COUNTER)}"
+    process = ManagedProcess("kinematics", [sys.executable, "-m", "par4_ros.nodes.kinematics_node"]
+                             + ros_args(namespace), log_path=pathlib.Path(tmp_path / "kinematics.log"))
+    process.start(env=dict(os.environ))
+    node = ros.create_node("kin_proc_client", namespace=namespace)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        client = node.create_client(SolveIK, "solve_ik")
+        assert client.wait_for_service(timeout_sec=30.0), process.tail()
+        future = client.call_async(SolveIK.Request(poses=[pose(0, 0, -0.9)]))
+        executor.spin_until_future_complete(future, timeout_sec=10.0)
+        assert future.result().codes[0].val == 1
+    finally:
+        executor.remove_node(node)
+        node.destroy_node()
+        code = process.stop(getattr(signal, signal_name), timeout=10.0)
+    assert code == 0, process.tail()

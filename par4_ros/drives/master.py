@@ -10,8 +10,10 @@ Timing semantics (what the drives see):
   reaches them (two periods after the tick: latched at the next SYNC, reached one interpolation
   period later), so the arm follows the trajectory on time.
 - A tick later than a whole period counts the skipped periods as missed and does not catch up with a
-  burst: the next RPDO carries the setpoint for the current time (limited to max_step_per_period from
-  the last one sent, so the drive never sees a jump). During the gap the drives hold the last target.
+  burst of frames. During the gap the drives hold the last target. The trajectory clock pauses for the
+  missed periods (every queued trajectory is shifted by them), so the next RPDO carries the next
+  planned setpoint: the drives see the planned sequence, late, never a jump. Tick-to-tick steps stay
+  within max_step_per_period in any case (the last line of defence below).
 - Every setpoint is clipped to the joint limits and step-limited before it is sent; clipping counts.
 Safety: stale TPDOs for tpdo_stale_periods, heartbeat loss, EMCY, a drive in FAULT, following error
 above the limit, a failed send -> quick stop of all drives in the same tick (or the next, if the send
@@ -194,6 +196,7 @@ class LoopStats:
     trajectories_rejected: int = 0
     trajectories_late: int = 0
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=10_000))
+    playback_delay: float = 0.0  # s the trajectory clock was paused for missed periods
     stalls: collections.deque = field(default_factory=lambda: collections.deque(maxlen=10_000))  # s late, >= 1 period
 
 
@@ -239,6 +242,7 @@ class DriveMaster:
         self.mode = Mode.DISABLED
         self.faults: list[str] = []          # latched causes (empty: no fault)
         self.events: collections.deque = collections.deque(maxlen=100)  # (time, text) for diagnostics
+        self.fault_log: collections.deque = collections.deque(maxlen=100)  # (tick, monotonic time, cause)
         self.booted = False
         self.boot_error = ""
         self._emcy_pending: list[emcy.Emergency] = []
@@ -315,6 +319,14 @@ class DriveMaster:
             self._send(0x000, bytes([0x01, 0]))  # start, all nodes
         except can.CanError as error:
             self._boot_failed(f"cannot send NMT start: {error}")
+        # Operational once each drive's heartbeat says so (this also proves the heartbeat consumer).
+        deadline = self.clock() + self.config.boot_timeout
+        while self.clock() < deadline and not all(d.nmt_state == "OPERATIONAL" for d in self.drives):
+            time.sleep(0.002)
+        silent = [d.node_id for d in self.drives if d.nmt_state != "OPERATIONAL"]
+        if silent:
+            self._boot_failed(f"drive node id(s) {silent} not OPERATIONAL (no heartbeat) within "
+                              f"{self.config.boot_timeout} s of NMT start")
         with self.lock:
             self.booted = True
             self._boot_time = self.clock()
@@ -409,6 +421,7 @@ class DriveMaster:
             if self.mode != Mode.ENABLED:
                 self.player.clear()
                 self._enabled_all = False
+                self._enable_tick = self._tick
                 self.mode = Mode.ENABLED
                 self._event("enable requested")
         deadline = self.clock() + (self.config.enable_timeout if timeout is None else timeout)
@@ -465,11 +478,7 @@ class DriveMaster:
     def fault(self, cause: str) -> None:
         """Latch a fault: quick stop of all drives from this tick on."""
         with self.lock:
-            if cause not in self.faults:
-                self.faults.append(cause)
-                self._event("FAULT: " + cause)
-            self.mode = Mode.QUICK_STOP
-            self.player.clear()
+            self._latch(cause)
 
     def submit_trajectory(self, times, positions, velocities=None, accelerations=None,
                           start_time: Optional[float] = None, received_time: Optional[float] = None) -> tuple[Code, str]:
@@ -637,6 +646,7 @@ class DriveMaster:
         # Caller holds the lock.
         if cause not in self.faults:
             self.faults.append(cause)
+            self.fault_log.append((self._tick, self.clock(), cause))
             self._event("FAULT: " + cause)
         self.mode = Mode.QUICK_STOP
         self.player.clear()
@@ -683,6 +693,10 @@ class DriveMaster:
                 self.stats.missed_periods += skipped
                 k += skipped
                 late -= skipped * period
+                # The trajectory clock pauses for the missed periods: the drives get the planned
+                # setpoint sequence, late, instead of a catch-up jump.
+                self.player.shift(skipped * period)
+                self.stats.playback_delay += skipped * period
             self.stats.lateness.append(late)
             try:
                 self._tick_once(start + (k + 2) * period)
@@ -766,17 +780,21 @@ class DriveMaster:
         return now - max(drive.last_heartbeat, since) <= self.config.heartbeat_timeout
 
     _boot_time = 0.0
+    _enable_tick = 0
     _resume_tick = 0
     _resume_time = 0.0
     _reset_grace_until = 0.0
 
     def _update_enable_state(self) -> None:
         if self.mode == Mode.ENABLED:
-            enabled = all(d.state == State.OPERATION_ENABLED for d in self.drives)
+            # Only TPDOs answering SYNCs after the request count (older ones may predate a quick stop).
+            enabled = all(d.state == State.OPERATION_ENABLED and d.tpdo_tick > self._enable_tick + 1
+                          for d in self.drives)
             if self._enabled_all and not enabled:
                 bad = [f"{d.node_id}: {d.state.name}" for d in self.drives if d.state != State.OPERATION_ENABLED]
                 self._latch("drive left OPERATION_ENABLED (" + ", ".join(bad) + ")")
-            elif enabled and not self._enabled_all:
+            elif enabled and not self._enabled_all and np.all(
+                    np.abs(self.commanded - [d.position for d in self.drives]) < self.config.start_tolerance):
                 self._enabled_all = True
                 self._event("all drives OPERATION_ENABLED")
         else:
@@ -809,20 +827,28 @@ class DriveMaster:
                 q, qd, qdd = self.commanded.copy(), np.zeros(n), np.zeros(n)
             q = np.where(np.isfinite(q), q, actual)
             if self.torque_model is not None:
-                torques = np.asarray(self.torque_model(q, qd, qdd), dtype=float)
+                # The drive applies the offset over the period that ends at `when`: take its middle.
+                if trajectory is not None:
+                    qm, qdm, qddm = trajectory.evaluate(when - 0.5 * self.config.sync_period - trajectory.start_time)
+                else:
+                    qm, qdm, qddm = q, qd, qdd
+                torques = np.asarray(self.torque_model(qm, qdm, qddm), dtype=float)
                 torques = np.where(np.isfinite(torques), torques, 0.0)
             targets = self._limit(q)
             self._targets.append((self._tick, targets.copy()))
         else:
-            # Not enabled: the target follows the arm, so enabling never jumps.
-            targets = np.where(np.isfinite(actual), actual, 0.0)
+            # Not enabled: the target follows the arm (step-limited too), so enabling never jumps.
+            if np.all(np.isfinite(actual)):
+                targets = self._limit(actual, count=False)
+            else:
+                targets = np.where(np.isfinite(self.commanded), self.commanded, 0.0)
             self._targets.append((self._tick, None))
         self.commanded = targets
         self.commanded_torque = torques if torques is not None else np.zeros(n)
         self._playing = trajectory
         return controlwords, targets, torques, trajectory
 
-    def _limit(self, q: np.ndarray) -> np.ndarray:
+    def _limit(self, q: np.ndarray, count: bool = True) -> np.ndarray:
         """Clip to the joint limits and to max_step_per_period from the last target sent."""
         limits = self.limits
         previous = self.commanded
@@ -834,7 +860,7 @@ class DriveMaster:
         counts = self.scaling.position_to_counts(limited)
         if np.any(counts < INT32_MIN) or np.any(counts > INT32_MAX):
             limited = previous.copy()
-        if np.any(np.abs(limited - q) > 1e-12):
+        if count and np.any(np.abs(limited - q) > 1e-12):
             self.stats.clamped_setpoints += 1
         return limited
 

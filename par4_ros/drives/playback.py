@@ -167,6 +167,12 @@ class TrajectoryPlayer:
             keys = [p.start_time for p in self._pending]
             self._pending.insert(bisect.bisect_right(keys, trajectory.start_time), trajectory)
 
+    def shift(self, delay: float) -> None:
+        """Delay the playing and queued trajectories by `delay` s (the bridge missed periods)."""
+        with self._lock:
+            for trajectory in ([self._current] if self._current is not None else []) + self._pending:
+                trajectory.start_time += delay
+
     def clear(self) -> None:
         with self._lock:
             self._current = None

@@ -8,8 +8,9 @@ heartbeat thread), so that four drives cost two Python threads. Each drive has:
 - the CiA 402 state machine (par4_ros.drives.cia402) in cyclic synchronous position mode;
 - a motor and arm model per joint: inertia (the dynamics core's actuator inertia), arm gravity, viscous
   friction, a torque limit, and a PD position loop with torque feed-forward at an internal rate of
-  4 kHz. The target latched at each SYNC is reached linearly over one interpolation period; with no new
-  SYNC the drive holds its last target. When the torque limit is hit the arm lags and then overshoots.
+  4 kHz. The reference moves at each segment's planned speed (latched target minus the previous one,
+  over the interpolation period), correcting its offset from the previous target over two periods, so
+  SYNC jitter does not jerk it; a late SYNC is bridged for at most half a period, then the drive holds. When the torque limit is hit the arm lags and then overshoots.
 - fault injection: drive fault with EMCY, heartbeat stop, frozen TPDOs.
 Positions are in counts etc. on the bus, exactly like a real drive; units.JointScaling converts.
 """
@@ -40,6 +41,7 @@ NMT_START, NMT_STOP, NMT_ENTER_PRE_OPERATIONAL, NMT_RESET_NODE, NMT_RESET_COMMUN
 SYNC_COB_ID = 0x080
 INTERNAL_RATE_HZ = 4000.0
 MAX_CATCH_UP_S = 0.1  # longest gap the model integrates at once (a stalled master)
+JITTER_TOLERANCE = 0.5  # periods a segment is extrapolated when the next SYNC is late
 
 ABORT_CANNOT_MAP = 0x06040041
 ABORT_PDO_TOO_LONG = 0x06040042
@@ -178,7 +180,8 @@ class SimulatedDrive:
         self.rpdo_layouts: dict[int, _PdoLayout] = {}
         self.tpdo_layouts: list[_PdoLayout] = []
         self.pending_target: int | None = None  # counts, from the latest RPDO, applied at the next SYNC
-        self.torque_offset = 0                   # per mille
+        self.torque_offset = 0                   # per mille, applied from the SYNC after its RPDO
+        self.pending_torque_offset = 0
         # Fault injection.
         self.heartbeat_enabled = True
         self.tpdos_frozen = False
@@ -190,6 +193,7 @@ class SimulatedDrive:
         self.segment_start = self.q       # CSP linear interpolation from here ...
         self.segment_end = self.q         # ... to the target latched at the last SYNC
         self.segment_elapsed = 0.0
+        self.segment_velocity = 0.0
         self.quick_stop_velocity = 0.0
         self.last_sync_time: float | None = None
         self.next_heartbeat = 0.0
@@ -347,6 +351,7 @@ class SimulatedDrive:
         if self.state == State.OPERATION_ENABLED and previous_state != State.OPERATION_ENABLED:
             # Enabling: hold where the arm is, whatever target was sent while disabled.
             self.reference = self.segment_start = self.segment_end = self.q
+            self.segment_velocity = 0.0
             self.pending_target = None
         if self.state == State.QUICK_STOP_ACTIVE and previous_state != State.QUICK_STOP_ACTIVE:
             self.quick_stop_velocity = self.qd
@@ -363,6 +368,7 @@ class SimulatedDrive:
         send(0x80 + self.node_id, emcy.encode(code, self.error_register))
 
     def _brake(self) -> None:
+        self.segment_velocity = 0.0
         self.qd = 0.0
         self.torque = 0.0
         self.reference = self.segment_start = self.segment_end = self.q
@@ -384,7 +390,7 @@ class SimulatedDrive:
             elif index == cia402.TARGET_POSITION:
                 self.pending_target = value  # counts
             elif index == cia402.TORQUE_OFFSET:
-                self.torque_offset = value
+                self.pending_torque_offset = value
         self.rpdo_count += 1
         return True
 
@@ -398,10 +404,16 @@ class SimulatedDrive:
         self.sync_count += 1
         self._integrate(dt, period)
         # Latch the newest target: it is reached linearly over the next interpolation period.
+        # Synchronous RPDO (transmission type 1): its values take effect at this SYNC.
+        self.torque_offset = self.pending_torque_offset if self.state == State.OPERATION_ENABLED else 0
         if self.pending_target is not None and self.state == State.OPERATION_ENABLED:
+            previous_target = self.segment_end
             self.segment_start = self.reference
             self.segment_end = self._direction * (self.pending_target - self._zero) / self._counts_per_rad
             self.segment_elapsed = 0.0
+            # The planned speed of this segment, plus a gentle correction of where the reference
+            # stands (a jittered SYNC leaves it off the previous target), spread over two periods.
+            self.segment_velocity = ((self.segment_end - previous_target) + 0.5 * (previous_target - self.reference)) / period
         self.pending_target = None
         if self.state == State.QUICK_STOP_ACTIVE and self.quick_stop_velocity == 0.0 and abs(self.qd) < 1e-3:
             self.state = State.SWITCH_ON_DISABLED  # quick stop option 2: stopped, then switch on disabled
@@ -430,19 +442,21 @@ class SimulatedDrive:
                 v = self.quick_stop_velocity
                 dv = math.copysign(min(abs(v), deceleration * h), v)
                 self.quick_stop_velocity = v - dv
-                self.reference += (v - dv / 2) * h
-                velocity_reference, ff = self.quick_stop_velocity, 0.0
+                velocity_reference, ff, step = v, 0.0, (v - dv / 2) * h
             else:
+                # The segment's speed; a SYNC that comes late (jitter) is bridged by going on for up
+                # to half a period, after which the drive holds.
                 self.segment_elapsed += h
-                fraction = min(self.segment_elapsed / period, 1.0)
-                self.reference = self.segment_start + fraction * (self.segment_end - self.segment_start)
-                velocity_reference = (self.segment_end - self.segment_start) / period if fraction < 1.0 else 0.0
-                ff = feedforward
+                moving = self.segment_elapsed <= period * (1.0 + JITTER_TOLERANCE)
+                velocity_reference = self.segment_velocity if moving else 0.0
+                ff, step = feedforward, velocity_reference * h
+            # Controller and plant at the same instant, then both advance by h.
             torque = kp * (self.reference - q) + kd * (velocity_reference - qd) + ff
             torque = min(max(torque, -limit), limit)
             qdd = (torque - friction * qd + gravity * math.cos(q)) / inertia
+            q += (qd + 0.5 * qdd * h) * h
             qd += qdd * h
-            q += qd * h
+            self.reference += step
         self.q, self.qd, self.torque = q, qd, torque
 
 

@@ -8,6 +8,7 @@ updates are validated by building a new model, and a rejected update keeps the l
 """
 from __future__ import annotations
 
+import array
 import math
 import sys
 import threading
@@ -75,6 +76,15 @@ DESCRIPTIONS = {
     "max_batch_poses": "largest batch a service accepts (poses or joint sets)",
     "tcp_pose_warn_period": "s between repeated warnings about bad joint_states",
 }
+
+
+def _doubles(values: np.ndarray) -> array.array:
+    """A float64[] field value: array.array skips rclpy's per-element checks (ms for thousands)."""
+    return array.array("d", np.ascontiguousarray(values, dtype=np.float64).tobytes())
+
+
+def _int32s(values: np.ndarray) -> array.array:
+    return array.array("i", np.ascontiguousarray(values, dtype=np.int32).tobytes())
 
 
 def yaw_quaternion(phi: float) -> tuple[float, float, float, float]:
@@ -217,12 +227,17 @@ class KinematicsNode(Node):
         solutions = [JointState(name=list(model.joint_names)) for _ in poses]
         if rows:
             X = np.array(rows, dtype=float)
-            ik = kin.inverse(X)
+            if len(rows) == 1:  # the scalar path: a single pose costs microseconds, not a batch set-up
+                one = kin.inverse(X[0])
+                q_rows, code_rows, margin_rows = one.q[None], one.code[None], one.margin[None]
+            else:
+                ik = kin.inverse(X)
+                q_rows, code_rows, margin_rows = ik.q, ik.code, ik.margin
             for row, k in enumerate(slots):
-                code = int(ik.code[row])
-                codes[k] = error_code(code, self._ik_message(kin, X[row], ik.q[row], code, float(ik.margin[row])))
+                code = int(code_rows[row])
+                codes[k] = error_code(code, self._ik_message(kin, X[row], q_rows[row], code, float(margin_rows[row])))
                 if code == Code.SUCCESS:
-                    solutions[k].position = ik.q[row].tolist()
+                    solutions[k].position = q_rows[row].tolist()
         for k, pose in enumerate(poses):
             solutions[k].header.stamp = pose.header.stamp
         response.solutions = solutions
@@ -288,8 +303,8 @@ class KinematicsNode(Node):
             return response
         ik = kin.inverse(flat.reshape(n, 4))
         q = np.where((ik.code == Code.SUCCESS)[:, None], ik.q, np.nan)
-        response.joint_positions = q.ravel()
-        response.codes = ik.code.astype(np.int32)
+        response.joint_positions = _doubles(q)
+        response.codes = _int32s(ik.code)
         response.status = self._batch_status(ik.code, "poses")
         return response
 
@@ -307,8 +322,8 @@ class KinematicsNode(Node):
             return response
         fk = kin.forward(flat.reshape(n, 4))
         X = np.where((fk.code == Code.SUCCESS)[:, None], fk.X, np.nan)
-        response.poses = X.ravel()
-        response.codes = fk.code.astype(np.int32)
+        response.poses = _doubles(X)
+        response.codes = _int32s(fk.code)
         response.status = self._batch_status(fk.code, "joint sets")
         return response
 

@@ -1,0 +1,22 @@
+# cycle_recorder: which topics go into the bag and how it is written.
+# Topic names are relative (the node's namespace applies); absolute names (/diagnostics) are kept.
+# topic_types pairs with topics: a type lets the recorder subscribe before the publisher exists (no
+# lost first messages); an empty entry means "take the type from the ROS graph once it appears".
+cycle_recorder:
+  ros__parameters:
+    topics: [joint_states, joint_trajectory, reference_pose, tcp_pose, drive_states, cycle_events, cycle_metrics]
+    topic_types:
+      - sensor_msgs/msg/JointState
+      - trajectory_msgs/msg/JointTrajectory
+      - geometry_msgs/msg/PoseStamped
+      - geometry_msgs/msg/PoseStamped
+      - par4_msgs/msg/DriveState
+      - par4_msgs/msg/CycleEvent
+      - par4_msgs/msg/CycleMetrics
+    output: ""              # bag directory; "" = par4_cycles_<date-time> in the working directory
+    compression: zstd       # MCAP chunk compression: zstd (rosbag2's default), lz4 or none
+    chunk_size: 786432      # bytes of messages per MCAP chunk (rosbag2_storage_mcap's default)
+    qos_depth: 10000        # subscription history; deep so bursts wait in DDS instead of being lost
+    max_queue: 200000       # messages waiting for the writer thread before new ones are dropped
+    flush_interval: 1.0     # s between forced chunk flushes: the most a crash (not SIGINT) can lose
+    discovery_period: 0.5   # s between looks at the ROS graph for topics still without a subscription

@@ -1,0 +1,337 @@
+"""Write rosbag2 bags in MCAP storage, laid out as Jazzy's `ros2 bag record` writes them (no ROS).
+
+A bag is a directory holding `<name>_0.mcap` and `metadata.yaml` (rosbag2 metadata version 9,
+ros_distro jazzy). The MCAP file uses the `ros2` profile, one `ros2msg` schema per type with the full
+definition embedded (so ros2 bag, Foxglove, PlotJuggler and mcap's own readers decode par4_msgs types
+without the package installed), channel metadata `offered_qos_profiles` and `topic_type_hash`, and a
+`rosbag2` metadata record carrying the serialized bag metadata, as rosbag2_storage_mcap does.
+The MCAP records themselves are written by the `mcap` library.
+
+`BagWriter` is single-threaded; `QueuedBagWriter` puts it on a thread of its own behind a queue, so
+that ROS callbacks only append (data, timestamps) and never wait for the disk.
+"""
+from __future__ import annotations
+
+import collections
+import importlib.metadata
+import os
+import pathlib
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping
+
+import yaml
+from mcap.writer import CompressionType, Writer as McapWriter
+
+from .errors import BagError
+from .msgdefs import normalize_type_name, type_info
+
+METADATA_VERSION = 9          # what Jazzy's rosbag2 writes
+ROS_DISTRO = "jazzy"
+DEFAULT_CHUNK_SIZE = 768 * 1024   # rosbag2_storage_mcap's default chunk size
+INFINITE_DURATION = {"sec": 9223372036, "nsec": 854775807}  # RMW_DURATION_INFINITE as rosbag2 writes it
+COMPRESSION = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
+_HISTORY = ("system_default", "keep_last", "keep_all", "unknown")
+_RELIABILITY = ("system_default", "reliable", "best_effort", "unknown", "best_available")
+_DURABILITY = ("system_default", "transient_local", "volatile", "unknown", "best_available")
+_LIVELINESS = ("system_default", "automatic", "manual_by_node", "manual_by_topic", "unknown",
+               "best_available")
+
+
+def _duration(nanoseconds: int | None) -> dict[str, int]:
+    if nanoseconds is None or nanoseconds < 0 or nanoseconds >= 9223372036854775807:
+        return dict(INFINITE_DURATION)
+    return {"sec": int(nanoseconds // 1_000_000_000), "nsec": int(nanoseconds % 1_000_000_000)}
+
+
+def qos_profile(history: str = "keep_last", depth: int = 10, reliability: str = "reliable",
+                durability: str = "volatile", deadline_ns: int | None = None,
+                lifespan_ns: int | None = None, liveliness: str = "automatic",
+                liveliness_lease_duration_ns: int | None = None,
+                avoid_ros_namespace_conventions: bool = False) -> dict[str, Any]:
+    """One offered QoS profile in rosbag2's version-9 form (None or negative durations = infinite)."""
+    for value, allowed, name in ((history, _HISTORY, "history"), (reliability, _RELIABILITY, "reliability"),
+                                 (durability, _DURABILITY, "durability"), (liveliness, _LIVELINESS, "liveliness")):
+        if value not in allowed:
+            raise BagError(f"QoS {name} {value!r} is not one of {', '.join(allowed)}")
+    return {
+        "history": history,
+        "depth": int(depth),
+        "reliability": reliability,
+        "durability": durability,
+        "deadline": _duration(deadline_ns),
+        "lifespan": _duration(lifespan_ns),
+        "liveliness": liveliness,
+        "liveliness_lease_duration": _duration(liveliness_lease_duration_ns),
+        "avoid_ros_namespace_conventions": bool(avoid_ros_namespace_conventions),
+    }
+
+
+@dataclass
+class _Topic:
+    channel_id: int
+    name: str
+    type_name: str
+    type_hash: str
+    offered_qos_profiles: list[dict[str, Any]]
+    serialization_format: str = "cdr"
+    message_count: int = 0
+
+
+@dataclass
+class BagWriter:
+    """A rosbag2 MCAP bag being written; use as a context manager or call open() and close()."""
+
+    path: pathlib.Path | str
+    compression: str = "zstd"
+    chunk_size: int = DEFAULT_CHUNK_SIZE
+    custom_data: Mapping[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.path = pathlib.Path(self.path)
+        if self.compression not in COMPRESSION:
+            raise BagError(f"compression {self.compression!r} is not one of {', '.join(COMPRESSION)}")
+        if not 1024 <= int(self.chunk_size) <= 1 << 30:
+            raise BagError(f"chunk_size {self.chunk_size} must be within 1 KiB..1 GiB")
+        self.storage_path = self.path / f"{self.path.name}_0.mcap"
+        self._stream = None
+        self._mcap: McapWriter | None = None
+        self._schemas: dict[str, int] = {}
+        self._topics: dict[int, _Topic] = {}
+        self._topic_keys: dict[tuple[str, str], int] = {}
+        self._start_ns: int | None = None
+        self._end_ns = 0
+        self._message_count = 0
+        self.closed = False
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def open(self) -> "BagWriter":
+        if self._mcap is not None or self.closed:
+            raise BagError(f"bag {self.path} was already opened")
+        if self.path.exists():
+            raise BagError(f"bag {self.path} exists already; choose a new name (bags are never overwritten)")
+        try:
+            self.path.mkdir(parents=True)
+            self._stream = open(self.storage_path, "xb")
+        except OSError as error:
+            raise BagError(f"cannot create bag {self.path}: {error.strerror or error}") from error
+        self._mcap = McapWriter(self._stream, chunk_size=int(self.chunk_size),
+                                compression=COMPRESSION[self.compression])
+        self._mcap.start(profile="ros2", library=_library_name())
+        return self
+
+    def __enter__(self) -> "BagWriter":
+        return self.open()
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._mcap is not None
+
+    # -- topics and messages -------------------------------------------------------------------
+    def add_topic(self, name: str, type_name: str, offered_qos_profiles: Iterable[Mapping[str, Any]] = (),
+                  definition: str | None = None, type_hash: str | None = None,
+                  serialization_format: str = "cdr") -> int:
+        """Register a topic and return its channel id (definition and hash default to the installed type's)."""
+        mcap = self._require_open()
+        if not name or not name.startswith("/"):
+            raise BagError(f"topic name {name!r} must be absolute (start with '/')")
+        type_name = normalize_type_name(type_name)
+        key = (name, type_name)
+        if key in self._topic_keys:
+            return self._topic_keys[key]
+        if definition is None or type_hash is None:
+            info = type_info(type_name)
+            definition = info.definition if definition is None else definition
+            type_hash = info.type_hash if type_hash is None else type_hash
+        if type_name not in self._schemas:
+            self._schemas[type_name] = mcap.register_schema(type_name, "ros2msg", definition.encode("utf-8"))
+        profiles = [dict(profile) for profile in offered_qos_profiles]
+        channel_id = mcap.register_channel(
+            name, serialization_format, self._schemas[type_name],
+            {"offered_qos_profiles": _dump_yaml(profiles).strip() if profiles else "",
+             "topic_type_hash": type_hash})
+        self._topics[channel_id] = _Topic(channel_id, name, type_name, type_hash, profiles, serialization_format)
+        self._topic_keys[key] = channel_id
+        return channel_id
+
+    def write(self, channel_id: int, log_time_ns: int, data: bytes | bytearray | memoryview,
+              publish_time_ns: int | None = None) -> None:
+        """Append one serialized (CDR) message; log_time is the receive time, as rosbag2 records it."""
+        mcap = self._require_open()
+        topic = self._topics.get(channel_id)
+        if topic is None:
+            raise BagError(f"unknown channel id {channel_id} in bag {self.path}")
+        log_time_ns = int(log_time_ns)
+        if log_time_ns < 0:
+            raise BagError(f"negative timestamp {log_time_ns} on {topic.name}")
+        mcap.add_message(channel_id, log_time=log_time_ns, data=bytes(data),
+                         publish_time=log_time_ns if publish_time_ns is None else int(publish_time_ns),
+                         sequence=topic.message_count)
+        topic.message_count += 1
+        self._message_count += 1
+        if self._start_ns is None or log_time_ns < self._start_ns:
+            self._start_ns = log_time_ns
+        self._end_ns = max(self._end_ns, log_time_ns)
+
+    def flush(self) -> None:
+        """Finish the current chunk and push it to the file (bounds what a crash could lose)."""
+        mcap = self._require_open()
+        mcap.flush()
+        self._stream.flush()
+
+    @property
+    def message_count(self) -> int:
+        return self._message_count
+
+    def topic_counts(self) -> dict[str, int]:
+        return {topic.name: topic.message_count for topic in self._topics.values()}
+
+    def metadata(self) -> dict[str, Any]:
+        """The rosbag2_bagfile_information mapping, in Jazzy's key order."""
+        start = self._start_ns or 0
+        duration = max(0, self._end_ns - start) if self._message_count else 0
+        relative = self.storage_path.name
+        return {
+            "version": METADATA_VERSION,
+            "storage_identifier": "mcap",
+            "duration": {"nanoseconds": duration},
+            "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": self._message_count,
+            "topics_with_message_count": [
+                {"topic_metadata": {"name": topic.name, "type": topic.type_name,
+                                    "serialization_format": topic.serialization_format,
+                                    "offered_qos_profiles": topic.offered_qos_profiles,
+                                    "type_description_hash": topic.type_hash},
+                 "message_count": topic.message_count}
+                for topic in self._topics.values()],
+            "compression_format": "",
+            "compression_mode": "",
+            "relative_file_paths": [relative],
+            "files": [{"path": relative, "starting_time": {"nanoseconds_since_epoch": start},
+                       "duration": {"nanoseconds": duration}, "message_count": self._message_count}],
+            "custom_data": dict(self.custom_data) or None,
+            "ros_distro": ROS_DISTRO,
+        }
+
+    def close(self) -> None:
+        """Write the MCAP summary and footer, then metadata.yaml (atomically). Safe to call twice."""
+        if self._mcap is None:
+            return
+        mcap, self._mcap = self._mcap, None
+        information = self.metadata()
+        try:
+            mcap.add_metadata("rosbag2", {"serialized_metadata": _dump_yaml(information),
+                                          "ROS_DISTRO": ROS_DISTRO})
+            mcap.finish()
+            self._stream.flush()
+            os.fsync(self._stream.fileno())
+            self._stream.close()
+            temporary = self.path / "metadata.yaml.tmp"
+            temporary.write_text(_dump_yaml({"rosbag2_bagfile_information": information}), encoding="utf-8")
+            temporary.replace(self.path / "metadata.yaml")
+        except OSError as error:
+            raise BagError(f"cannot finish bag {self.path}: {error.strerror or error}") from error
+        finally:
+            self.closed = True
+
+    def _require_open(self) -> McapWriter:
+        if self._mcap is None:
+            raise BagError(f"bag {self.path} is not open")
+        return self._mcap
+
+
+class QueuedBagWriter:
+    """A BagWriter on a writer thread of its own: submit() only appends to a bounded queue.
+
+    Messages beyond max_queue (the disk or the GIL fell behind for too long) are counted in
+    `dropped` instead of blocking the caller. close() drains the queue, then closes the bag.
+    """
+
+    def __init__(self, writer: BagWriter, max_queue: int = 100_000, flush_interval: float = 1.0) -> None:
+        if max_queue < 1:
+            raise BagError("max_queue must be at least 1")
+        if not flush_interval > 0:
+            raise BagError("flush_interval must be positive")
+        self.writer = writer
+        self.max_queue = int(max_queue)
+        self.flush_interval = float(flush_interval)
+        self.dropped = 0
+        self.submitted = 0
+        self.error: BaseException | None = None
+        self._queue: collections.deque = collections.deque()
+        self._lock = threading.Lock()          # guards the BagWriter (writer thread vs add_topic/close)
+        self._wake = threading.Event()
+        self._stopping = False
+        if not writer.is_open:
+            writer.open()
+        self._thread = threading.Thread(target=self._run, name="bag_writer", daemon=True)
+        self._thread.start()
+
+    def add_topic(self, *args, **kwargs) -> int:
+        with self._lock:
+            return self.writer.add_topic(*args, **kwargs)
+
+    def submit(self, channel_id: int, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> bool:
+        """Queue one message; False if it was dropped (queue full, writer failed or closing)."""
+        if self._stopping or self.error is not None or len(self._queue) >= self.max_queue:
+            self.dropped += 1
+            return False
+        self._queue.append((channel_id, log_time_ns, data, publish_time_ns))
+        self.submitted += 1
+        if len(self._queue) == 1:
+            self._wake.set()
+        return True
+
+    @property
+    def pending(self) -> int:
+        return len(self._queue)
+
+    def _drain(self) -> None:
+        queue = self._queue
+        with self._lock:
+            while queue:
+                channel_id, log_time_ns, data, publish_time_ns = queue.popleft()
+                self.writer.write(channel_id, log_time_ns, data, publish_time_ns)
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        try:
+            while not self._stopping:
+                self._wake.wait(timeout=0.05)
+                self._wake.clear()
+                self._drain()
+                if time.monotonic() - last_flush >= self.flush_interval:
+                    with self._lock:
+                        self.writer.flush()
+                    last_flush = time.monotonic()
+            self._drain()
+        except BaseException as error:  # noqa: BLE001 (kept and re-raised by close)
+            self.error = error
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Write everything queued, then close the bag (summary, footer, metadata.yaml)."""
+        if self._stopping and not self._thread.is_alive() and self.writer.closed:
+            return
+        self._stopping = True
+        self._wake.set()
+        self._thread.join(timeout=timeout)
+        with self._lock:
+            self.writer.close()
+        if self.error is not None:
+            raise BagError(f"bag writer failed: {self.error}") from self.error
+
+
+def _dump_yaml(data: Any) -> str:
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=False, width=1000)
+
+
+def _library_name() -> str:
+    try:
+        version = importlib.metadata.version("mcap")
+    except importlib.metadata.PackageNotFoundError:
+        version = "unknown"
+    return f"par4_ros cycle_recorder (mcap {version})"

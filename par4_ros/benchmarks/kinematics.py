@@ -1,0 +1,169 @@
+"""Kinematics benchmarks: core IK/FK (single and batch) and the solve_ik service of a kinematics node
+running in another process, called through a real rclpy client.
+
+Goals (issue 3): ik batch >= 2e6 poses/s, ik single <= 20 us, fk single <= 100 us, fk batch >= 1e5/s,
+service p50 <= 0.5 ms and p99 <= 2 ms for one pose, 1000-pose batch <= 10 ms.
+"""
+from __future__ import annotations
+
+import array
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from . import Figure
+
+MACHINE = f"{os.cpu_count()} CPUs, shared with whatever else runs"
+
+
+def _workspace_poses(n: int, seed: int = 0) -> np.ndarray:
+    """Poses around the Adept cycle's working volume, every yaw in range."""
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(-0.3, 0.3, (n, 2)), rng.uniform(-1.0, -0.75, n),
+                            rng.uniform(-math.pi, math.pi, n)])
+
+
+def _best_rate(function, n: int, repeats: int) -> float:
+    function()
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        best = min(best, time.perf_counter() - start)
+    return n / best
+
+
+def _per_call_us(function, arguments, rounds: int = 5) -> float:
+    """Median over rounds of the mean time per call across `arguments` (varied inputs, no caching)."""
+    for a in arguments[:50]:
+        function(a)
+    means = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for a in arguments:
+            function(a)
+        means.append((time.perf_counter() - start) / len(arguments))
+    return statistics.median(means) * 1e6
+
+
+def core_figures() -> list[Figure]:
+    from ..kinematics import Par4Kinematics
+    from ..model import Par4Model
+
+    kin = Par4Kinematics(Par4Model.load())
+    X = _workspace_poses(1_000_000)
+    ik = kin.inverse(X)
+    solved = ik.code == 1
+    q = ik.q[solved]
+    figures = [
+        Figure("ik_batch_poses_per_s", _best_rate(lambda: kin.inverse(X), len(X), 3), "poses/s",
+               f"1e6 poses incl. codes, margin and J_x conditioning; {MACHINE}"),
+    ]
+    singles_X = list(X[solved][:4000])
+    figures.append(Figure("ik_single_us", _per_call_us(kin.inverse, singles_X), "us",
+                          "one pose shaped (4,) incl. codes, margin and conditioning"))
+    singles_q = list(q[:1000])
+    fk_one = [kin.forward(v) for v in singles_q[:200]]
+    iterations = statistics.mean(float(r.iterations) for r in fk_one)
+    figures.append(Figure("fk_single_us", _per_call_us(kin.forward, singles_q), "us",
+                          f"one joint set, cold start (no X_guess), mean {iterations:.1f} Newton iterations, "
+                          "incl. the working-mode check"))
+    q_batch = q[:100_000]
+    figures.append(Figure("fk_batch_poses_per_s", _best_rate(lambda: kin.forward(q_batch), len(q_batch), 3),
+                          "poses/s", "1e5 joint sets, cold start, incl. the working-mode check"))
+    return figures
+
+
+def service_figures(calls: int = 2000) -> list[Figure]:
+    """Start the node as a subprocess, call it from here: round-trip latencies."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from par4_msgs.srv import SolveIK, SolveIKBatch
+    from geometry_msgs.msg import PoseStamped
+
+    from ..processes import ManagedProcess, ros_args
+
+    namespace = f"/bench_kinematics_{os.getpid()}"
+    log = os.path.join(tempfile.gettempdir(), f"bench_kinematics_{os.getpid()}.log")
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    node_process = ManagedProcess("kinematics", [sys.executable, "-m", "par4_ros.nodes.kinematics_node"]
+                                  + ros_args(namespace), log_path=__import__("pathlib").Path(log))
+    node_process.start(env=env)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = rclpy.create_node("bench_kinematics_client", namespace=namespace, context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        single = node.create_client(SolveIK, "solve_ik")
+        batch = node.create_client(SolveIKBatch, "solve_ik_batch")
+        if not (single.wait_for_service(timeout_sec=30.0) and batch.wait_for_service(timeout_sec=10.0)):
+            raise RuntimeError(f"kinematics node did not come up: {node_process.tail()}")
+
+        def call(client, request):
+            # spin_once until done: rclpy's spin_until_future_complete adds milliseconds of its own.
+            future = client.call_async(request)
+            deadline = time.monotonic() + 5.0
+            while not future.done():
+                executor.spin_once(timeout_sec=0.01)
+                if time.monotonic() > deadline:
+                    raise RuntimeError("service call timed out")
+            return future.result()
+
+        poses = _workspace_poses(calls, seed=3)
+        requests = []
+        for x, y, z, phi in poses:
+            msg = PoseStamped()
+            msg.header.frame_id = "par4_base"
+            msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = x, y, z
+            msg.pose.orientation.z, msg.pose.orientation.w = math.sin(phi / 2), math.cos(phi / 2)
+            requests.append(SolveIK.Request(poses=[msg]))
+        for request in requests[:100]:  # warm-up: discovery, first-call allocations
+            call(single, request)
+        latencies = []
+        for request in requests:
+            start = time.perf_counter()
+            response = call(single, request)
+            latencies.append(time.perf_counter() - start)
+            if len(response.codes) != 1:
+                raise RuntimeError("solve_ik answered without a code")
+        latencies_ms = np.array(latencies) * 1e3
+        flat = array.array("d", _workspace_poses(1000, seed=4).ravel().tobytes())
+        batch_request = SolveIKBatch.Request(poses=flat)
+        for _ in range(5):
+            call(batch, batch_request)
+        batch_ms = []
+        for _ in range(100):
+            start = time.perf_counter()
+            response = call(batch, batch_request)
+            batch_ms.append((time.perf_counter() - start) * 1e3)
+            if len(response.codes) != 1000:
+                raise RuntimeError("solve_ik_batch answered the wrong number of codes")
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+        node_process.stop()
+    note = (f"one pose per SolveIK call, {calls} calls, client in the benchmark process, node in another "
+            "(Fast DDS, localhost), client spin_once loop; node: run_node's MultiThreadedExecutor")
+    return [
+        Figure("ik_service_p50_ms", float(np.percentile(latencies_ms, 50)), "ms", note),
+        Figure("ik_service_p99_ms", float(np.percentile(latencies_ms, 99)), "ms", note),
+        Figure("ik_service_batch1000_ms", float(statistics.median(batch_ms)), "ms",
+               "SolveIKBatch with 1000 poses, median of 100 calls, same set-up"),
+    ]
+
+
+def run() -> list[Figure]:
+    return core_figures() + service_figures()
+
+
+if __name__ == "__main__":  # the service part alone: python -m par4_ros.benchmarks.kinematics
+    for figure in service_figures():
+        print(f"{figure.name}: {figure.value:.6g} {figure.unit}")

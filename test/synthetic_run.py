@@ -1,0 +1,147 @@
+"""An independently written bag of a synthetic run, for the analysis tests.
+
+Written with rosbags' own writer and typestore (not par4_ros.bag), laid out like the real system:
+cycle_events, joint_trajectory (one per cycle, points every 2 ms), joint_states at 1 kHz, under a
+namespace. The plan is an analytic closed path with known derivatives; 'measured' is the plan
+delayed by `delay`, optionally with a known bump past the far end point in +x.
+"""
+from __future__ import annotations
+
+import math
+import pathlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.msg import get_types_from_msg
+
+MSG_DIR = pathlib.Path(__file__).resolve().parents[1] / "par4_msgs_spec" / "msg"
+
+
+def typestore():
+    store = get_typestore(Stores.ROS2_JAZZY)
+    types = {}
+    for name in ("ErrorCode", "CycleEvent", "CycleMetrics", "DriveState"):
+        types.update(get_types_from_msg((MSG_DIR / f"{name}.msg").read_text(), f"par4_msgs/msg/{name}"))
+    store.register(types)
+    return store
+
+
+@dataclass
+class SyntheticPath:
+    """A closed Adept-like path of period T: across and back in x (a cycloidal profile each way, at
+    rest with zero acceleration at both end points) while z rises by H and comes down (b = u^2 / 4,
+    u = 1 - cos 2 pi tau) in each half; tau = 2 t / T within a half."""
+
+    length: float = 0.305
+    height: float = 0.025
+    period: float = 0.400
+    z0: float = -0.875
+
+    def state(self, t):
+        """X, Xd, Xdd, Xddd (N, 4) at times t since the cycle start (at rest outside [0, T])."""
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.period)
+        L, H, half = self.length, self.height, self.period / 2
+        second = t > half
+        tau = np.where(second, t - half, t) / half
+        rate = 1.0 / half
+        a = 2 * np.pi * tau
+        s = tau - np.sin(a) / (2 * np.pi)
+        s1, s2, s3 = 1 - np.cos(a), 2 * np.pi * np.sin(a), 4 * np.pi ** 2 * np.cos(a)
+        direction = np.where(second, -1.0, 1.0)
+        x = np.where(second, L / 2 - L * s, -L / 2 + L * s)
+        u, u1, u2, u3 = 1 - np.cos(a), 2 * np.pi * np.sin(a), 4 * np.pi ** 2 * np.cos(a), -8 * np.pi ** 3 * np.sin(a)
+        b, b1, b2, b3 = u * u / 4, u * u1 / 2, (u1 * u1 + u * u2) / 2, (3 * u1 * u2 + u * u3) / 2
+        zeros = np.zeros_like(t)
+        make = lambda p, q: np.stack([p, zeros, q, zeros], axis=1)  # noqa: E731
+        X = make(x, self.z0 + H * b)
+        Xd = make(direction * L * s1 * rate, H * b1 * rate)
+        Xdd = make(direction * L * s2 * rate ** 2, H * b2 * rate ** 2)
+        Xddd = make(direction * L * s3 * rate ** 3, H * b3 * rate ** 3)
+        return X, Xd, Xdd, Xddd
+
+
+def _time(store, seconds: float):
+    Time = store.types["builtin_interfaces/msg/Time"]
+    total = int(round(seconds * 1e9))
+    return Time(sec=total // 1_000_000_000, nanosec=total % 1_000_000_000)
+
+
+def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0.004, namespace="/par4",
+              storage="mcap", t_start=1000.0, gap=0.0, path_shape: SyntheticPath | None = None,
+              topics=("cycle_events", "joint_trajectory", "joint_states")):
+    """Write the bag; returns a dict of the ground truth the tests compare with."""
+    shape = path_shape or SyntheticPath()
+    store = typestore()
+    T = store.types
+    Header = T["std_msgs/msg/Header"]
+    Duration = T["builtin_interfaces/msg/Duration"]
+    starts = [t_start + k * (shape.period + gap) for k in range(cycles)]
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    joint_names = ["joint_0", "joint_1", "joint_2", "joint_3"]
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+        conns = {}
+        types = {"cycle_events": "par4_msgs/msg/CycleEvent",
+                 "joint_trajectory": "trajectory_msgs/msg/JointTrajectory",
+                 "joint_states": "sensor_msgs/msg/JointState"}
+        for rel in topics:
+            conns[rel] = writer.add_connection(f"{namespace}/{rel}", types[rel], typestore=store)
+        messages = []  # (log_time_ns, rel, msg)
+
+        def add(rel, seconds, msg):
+            if rel in conns:
+                messages.append((int(round(seconds * 1e9)), rel, msg))
+
+        ErrorCode = T["par4_msgs/msg/ErrorCode"]
+        Event = T["par4_msgs/msg/CycleEvent"]
+        for index, start in enumerate(starts):
+            for kind, when in ((1, start), (2, start + shape.period)):
+                add("cycle_events", when, Event(header=Header(stamp=_time(store, when), frame_id=""), event=kind,
+                                                cycle_index=index, planned_duration=shape.period,
+                                                code=ErrorCode(val=1, message="")))
+            # The plan: IK of the analytic path, 2 ms points, joint rates from the Jacobians.
+            tfs = np.arange(0.0, shape.period + 1e-9, 0.002)
+            X, Xd, Xdd, _ = shape.state(tfs)
+            q = kinematics.inverse(X).q
+            qd = kinematics.joint_velocities(X, q, Xd)
+            qdd = kinematics.joint_accelerations(X, q, Xd, Xdd)
+            Point = T["trajectory_msgs/msg/JointTrajectoryPoint"]
+            points = [Point(positions=q[i].copy(), velocities=qd[i].copy(), accelerations=qdd[i].copy(),
+                            effort=np.zeros(0), time_from_start=Duration(sec=int(tfs[i]),
+                                                                         nanosec=int(round((tfs[i] % 1) * 1e9))))
+                      for i in range(len(tfs))]
+            add("joint_trajectory", start - 0.05, T["trajectory_msgs/msg/JointTrajectory"](
+                header=Header(stamp=_time(store, start), frame_id="par4_base"), joint_names=joint_names,
+                points=points))
+        # Measured: the plan delayed, at 1 kHz from before the first start to after the last end.
+        t_meas = np.arange(starts[0] - 0.05, starts[-1] + shape.period + 0.1, 0.001)
+        X_meas = measured_pose(t_meas, starts, shape, delay, bump, bump_width)
+        q_meas = kinematics.inverse(X_meas).q
+        JointState = T["sensor_msgs/msg/JointState"]
+        for i, t in enumerate(t_meas):
+            add("joint_states", t, JointState(header=Header(stamp=_time(store, t), frame_id=""), name=joint_names,
+                                             position=q_meas[i].copy(), velocity=np.zeros(4),
+                                             effort=np.zeros(0)))
+        messages.sort(key=lambda item: item[0])
+        for log_time, rel, msg in messages:
+            writer.write(conns[rel], log_time, store.serialize_cdr(msg, msg.__msgtype__))
+    return {"starts": starts, "shape": shape, "delay": delay, "bump": bump, "t_meas": t_meas,
+            "X_meas": X_meas, "q_meas": q_meas}
+
+
+def plan_pose(t, starts, shape):
+    """Planned X at absolute times t (the path of whichever cycle covers t)."""
+    t = np.asarray(t, dtype=float)
+    index = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(starts) - 1)
+    return shape.state(t - np.asarray(starts)[index])[0]
+
+
+def measured_pose(t, starts, shape, delay, bump=0.0, bump_width=0.004):
+    X = plan_pose(np.asarray(t) - delay, starts, shape)
+    if bump:
+        for start in starts:
+            centre = start + shape.period / 2 + delay  # the far end point, reached late by the delay
+            X[:, 0] += bump * np.exp(-((np.asarray(t) - centre) / bump_width) ** 2)
+    return X

@@ -1,0 +1,185 @@
+"""The can_bridge node in-process with the real rclpy stack and its simulated drives."""
+import threading
+import time
+
+import numpy as np
+import pytest
+from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from drives_fixtures import quintic_move, wait_until
+from helpers import wait_for
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from par4_msgs.msg import DriveState
+from par4_ros.nodes.can_bridge_node import CanBridgeNode
+
+_count = [0]
+
+
+class Client:
+    """Subscribers and service clients talking to one bridge namespace."""
+
+    def __init__(self, executor, namespace):
+        self.node = Node(f"can_bridge_test_client_{namespace}", namespace=namespace)
+        self.lock = threading.Lock()
+        self.joint_states, self.drive_states, self.diagnostics = [], {}, []
+        self.node.create_subscription(JointState, "joint_states", self._joint_state, 50)
+        self.node.create_subscription(DriveState, "drive_states", self._drive_state, 50)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._diagnostic, 50)
+        self.trajectory_pub = self.node.create_publisher(JointTrajectory, "joint_trajectory", 10)
+        self.clients = {name: self.node.create_client(Trigger, name) for name in ("enable", "disable", "halt", "reset_fault")}
+        executor.add_node(self.node)
+
+    def _joint_state(self, msg):
+        with self.lock:
+            self.joint_states.append(msg)
+
+    def _drive_state(self, msg):
+        with self.lock:
+            self.drive_states[msg.node_id] = msg
+
+    def _diagnostic(self, msg):
+        with self.lock:
+            self.diagnostics.append(msg)
+
+    def call(self, name, timeout=5.0):
+        client = self.clients[name]
+        assert client.wait_for_service(timeout_sec=5.0)
+        return wait_for(client.call_async(Trigger.Request()), timeout)
+
+    def latest_position(self):
+        with self.lock:
+            return np.array(self.joint_states[-1].position) if self.joint_states else None
+
+    def bus_status(self, namespace_filter=None):
+        with self.lock:
+            for array in reversed(self.diagnostics):
+                for status in array.status:
+                    if status.name == "can_bridge: bus" and status.hardware_id.endswith(namespace_filter):
+                        return array
+        return None
+
+
+@pytest.fixture
+def bridge_node(executor):
+    _count[0] += 1
+    namespace = f"canb{_count[0]}"
+    channel = f"node_test_{_count[0]}_{time.monotonic_ns()}"
+    node = CanBridgeNode(namespace=namespace, parameter_overrides=[
+        Parameter("channel", value=channel), Parameter("heartbeat_period", value=0.02),
+        Parameter("heartbeat_timeout", value=0.1), Parameter("diagnostics_rate", value=10.0),
+        Parameter("drive_state_rate", value=20.0)])
+    executor.add_node(node)
+    client = Client(executor, namespace)
+    yield node, client, channel
+    node.close()
+
+
+def diagnostics_for(client, channel):
+    array = client.bus_status(channel)
+    return {s.name: s for s in array.status} if array else {}
+
+
+def test_starts_disabled_and_reports_every_drive(bridge_node):
+    node, client, channel = bridge_node
+    assert wait_until(lambda: len(client.drive_states) == 4 and client.joint_states and diagnostics_for(client, channel), 5.0)
+    for node_id, state in client.drive_states.items():
+        assert state.state == DriveState.SWITCH_ON_DISABLED and state.state_name == "SWITCH_ON_DISABLED"
+        assert state.nmt_state == "OPERATIONAL" and state.mode_of_operation == 8 and state.heartbeat_ok
+        assert state.joint_name == f"joint_{node_id - 1}"
+    message = client.joint_states[-1]
+    assert list(message.name) == ["joint_0", "joint_1", "joint_2", "joint_3"]
+    assert np.allclose(message.position, 0.6, atol=1e-6) and len(message.effort) == 4
+    statuses = diagnostics_for(client, channel)
+    assert len(statuses) == 5
+    assert statuses["can_bridge: bus"].level == DiagnosticStatus.OK
+    assert "disabled" in statuses["can_bridge: bus"].message
+
+
+def trajectory_message(names, t, p, v, a, order):
+    message = JointTrajectory()
+    message.joint_names = [names[k] for k in order]
+    for k in range(len(t)):
+        point = JointTrajectoryPoint()
+        point.positions = [float(x) for x in p[k, order]]
+        point.velocities = [float(x) for x in v[k, order]]
+        point.accelerations = [float(x) for x in a[k, order]]
+        seconds = float(t[k])
+        point.time_from_start = Duration(sec=int(seconds), nanosec=int(round((seconds % 1) * 1e9)))
+        message.points.append(point)
+    return message
+
+
+def test_enable_and_play_a_trajectory_from_the_topic(bridge_node):
+    node, client, channel = bridge_node
+    assert wait_until(lambda: client.latest_position() is not None, 5.0)
+    response = client.call("enable")
+    assert response.success, response.message
+    q0 = node.master.commanded.copy()
+    t, p, v, a = quintic_move(q0, [0.2, 0.1, -0.1, 0.15], 0.3)
+    names = ["joint_0", "joint_1", "joint_2", "joint_3"]
+    # Bad messages first: each is rejected and the node keeps running.
+    bad = trajectory_message(names, t, p, v, a, [0, 1, 2, 3])
+    bad.points[3].positions[1] = float("nan")
+    client.trajectory_pub.publish(bad)
+    short = trajectory_message(names, t, p, v, a, [0, 1, 2, 3])
+    short.points[2].velocities = [0.0]
+    client.trajectory_pub.publish(short)
+    unknown = trajectory_message(names, t, p, v, a, [0, 1, 2, 3])
+    unknown.joint_names = ["joint_0", "joint_1", "joint_2", "elbow"]
+    client.trajectory_pub.publish(unknown)
+    assert wait_until(lambda: node.rejected_trajectories == 3, 3.0), node.last_trajectory_result
+    # A good one, joints in another order than the bridge's.
+    client.trajectory_pub.publish(trajectory_message(names, t, p, v, a, [2, 0, 3, 1]))
+    assert wait_until(lambda: client.latest_position() is not None and np.allclose(client.latest_position(), p[-1], atol=2e-3), 5.0), \
+        (client.latest_position(), p[-1], node.last_trajectory_result)
+    assert node.last_trajectory_result == "SUCCESS" and not node.master.faults
+    assert all(s.state == DriveState.OPERATION_ENABLED for s in client.drive_states.values())
+
+
+def test_fault_reported_in_diagnostics_and_recovered(bridge_node):
+    node, client, channel = bridge_node
+    assert wait_until(lambda: client.latest_position() is not None, 5.0)
+    assert client.call("enable").success
+    node.sims.inject_fault(2, 0x2310)
+
+    def error_reported():
+        statuses = diagnostics_for(client, channel)
+        bus = statuses.get("can_bridge: bus")
+        drive = statuses.get("can_bridge: drive 2 (joint_1)")
+        return bus is not None and bus.level == DiagnosticStatus.ERROR and "over-current" in bus.message \
+            and drive.level == DiagnosticStatus.ERROR
+
+    assert wait_until(error_reported, 3.0)
+    assert wait_until(lambda: client.drive_states.get(2) and client.drive_states[2].last_emcy_code == 0x2310, 2.0)
+    response = client.call("enable")
+    assert not response.success and "reset_fault" in response.message
+    assert client.call("reset_fault").success
+    response = client.call("enable")
+    assert response.success, response.message
+    client.diagnostics.clear()
+    assert wait_until(lambda: diagnostics_for(client, channel).get("can_bridge: bus") is not None
+                      and diagnostics_for(client, channel)["can_bridge: bus"].level == DiagnosticStatus.OK, 3.0)
+    assert client.call("halt").success
+    assert wait_until(lambda: all(s.state == DriveState.SWITCH_ON_DISABLED for s in client.drive_states.values()), 3.0)
+
+
+def test_parameter_updates_are_validated(bridge_node):
+    node, client, channel = bridge_node
+    results = node.set_parameters([Parameter("following_error_limit", value=5.0)])
+    assert not results[0].successful
+    results = node.set_parameters([Parameter("feedforward", value="magic")])
+    assert not results[0].successful and "feedforward" in results[0].reason
+    results = node.set_parameters([Parameter("channel", value="elsewhere")])
+    assert not results[0].successful  # read-only: needs a restart
+    results = node.set_parameters([Parameter("heartbeat_timeout", value=0.015)])
+    assert not results[0].successful and "heartbeat_timeout" in results[0].reason  # below the heartbeat period
+    assert node.master.config.following_error_limit == 0.05 and node.master.config.heartbeat_timeout == 0.1
+    results = node.set_parameters([Parameter("following_error_limit", value=0.08), Parameter("feedforward", value="none")])
+    assert all(r.successful for r in results)
+    assert node.master.config.following_error_limit == 0.08 and node.master.torque_model is None
+    assert node.get_parameter("following_error_limit").value == 0.08

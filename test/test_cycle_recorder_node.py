@@ -1,0 +1,144 @@
+"""cycle_recorder with real rclpy: in-process publishers -> recorder -> bag read back independently."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import yaml
+
+from par4_ros.bag import BagReader
+
+
+def _wait_until(condition, timeout=10.0, what="condition"):
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{what} not reached in {timeout} s")
+        time.sleep(0.01)
+
+
+def _recorder(tmp_path, namespace, **overrides):
+    from rclpy.parameter import Parameter
+
+    from par4_ros.nodes.cycle_recorder_node import CycleRecorder
+
+    parameters = [Parameter("output", value=str(tmp_path / "bag"))]
+    parameters += [Parameter(name, value=value) for name, value in overrides.items()]
+    return CycleRecorder(namespace=namespace, parameter_overrides=parameters)
+
+
+def test_records_the_configured_topics_with_counts_and_content(ros, executor, tmp_path):
+    from par4_msgs.msg import CycleEvent
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+
+    namespace = f"/rec{os.getpid()}"
+    recorder = _recorder(tmp_path, namespace,
+                         topics=["joint_states", "cycle_events", "chatter", "lossy"],
+                         topic_types=["sensor_msgs/msg/JointState", "par4_msgs/msg/CycleEvent", "", ""])
+    executor.add_node(recorder)
+    publisher_node = ros.create_node("recorder_test_publisher", namespace=namespace)
+    executor.add_node(publisher_node)
+    states = publisher_node.create_publisher(JointState, "joint_states", 100)
+    events = publisher_node.create_publisher(CycleEvent, "cycle_events", 10)
+    chatter = publisher_node.create_publisher(String, "chatter", 10)          # type found in the graph
+    lossy = publisher_node.create_publisher(String, "lossy",                  # best effort: must still match
+                                            QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    full = {name: f"{namespace}/{name}" for name in ("joint_states", "cycle_events", "chatter", "lossy")}
+    _wait_until(lambda: set(recorder.subscribed_topics()) == set(full.values()), what="all subscriptions")
+    _wait_until(lambda: states.get_subscription_count() and events.get_subscription_count()
+                and chatter.get_subscription_count() and lossy.get_subscription_count(), what="matching")
+
+    for i in range(300):
+        msg = JointState(name=["joint_0", "joint_1", "joint_2", "joint_3"], position=[0.001 * i, 0.0, 0.0, 0.0])
+        msg.header.stamp.sec = i
+        states.publish(msg)
+        if i % 100 == 0:
+            events.publish(CycleEvent(event=CycleEvent.CYCLE_START, cycle_index=i // 100, planned_duration=0.28))
+            chatter.publish(String(data=f"hello {i}"))
+            lossy.publish(String(data=f"lossy {i}"))
+        if i % 50 == 0:
+            time.sleep(0.005)
+    expected = {full["joint_states"]: 300, full["cycle_events"]: 3, full["chatter"]: 3}
+    _wait_until(lambda: all(recorder.message_counts()[k] >= v for k, v in expected.items())
+                and recorder.message_counts()[full["lossy"]] >= 1, what="all messages received")
+
+    # Rejected parameter updates leave the recorder running with its settings.
+    from rclpy.parameter import Parameter
+
+    result = recorder.set_parameters([Parameter("flush_interval", value=-1.0)])[0]
+    assert not result.successful
+    result = recorder.set_parameters([Parameter("output", value="/tmp/elsewhere")])[0]
+    assert not result.successful and "output" in result.reason
+    assert recorder.set_parameters([Parameter("flush_interval", value=0.2)])[0].successful
+
+    recorder.close()
+    assert recorder.dropped == 0
+    with BagReader(recorder.bag_path) as bag:
+        counts = {t.name: t.message_count for t in bag.topics()}
+        assert {k: counts[k] for k in expected} == expected
+        positions = [m.message.position[0] for m in bag.messages([full["joint_states"]])]
+        chatter_text = [m.message.data for m in bag.messages([full["chatter"]])]
+        types = {t.name: t.type_name for t in bag.topics()}
+    assert positions == pytest.approx([0.001 * i for i in range(300)])
+    assert chatter_text == ["hello 0", "hello 100", "hello 200"]
+    assert types[full["cycle_events"]] == "par4_msgs/msg/CycleEvent"
+    info = yaml.safe_load((recorder.bag_path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    offered = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+               for t in info["topics_with_message_count"]}
+    assert offered[full["lossy"]][0]["reliability"] == "best_effort"
+    assert offered[full["joint_states"]] == [] or offered[full["joint_states"]][0]["depth"] == 100
+
+
+def test_bad_configuration_is_refused_with_a_reason(ros, tmp_path):
+    from par4_ros.config import ConfigError
+
+    with pytest.raises(ConfigError, match="topic_types"):
+        _recorder(tmp_path, "/bad", topics=["a", "b"], topic_types=["std_msgs/msg/String"])
+
+
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
+def test_signal_mid_run_leaves_a_valid_bag(ros, executor, tmp_path, stop_signal):
+    from sensor_msgs.msg import JointState
+
+    namespace = f"/sig{os.getpid()}_{int(stop_signal)}"
+    bag_path = tmp_path / "bag"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "par4_ros.nodes.cycle_recorder_node", "--ros-args", "-r", f"__ns:={namespace}",
+         "-p", f"output:={bag_path}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        node = ros.create_node("signal_test_publisher", namespace=namespace)
+        executor.add_node(node)
+        publisher = node.create_publisher(JointState, "joint_states", 100)
+        _wait_until(lambda: publisher.get_subscription_count() > 0, timeout=30, what="recorder subscription")
+        published = 0
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:   # mid-run: messages still flowing when the signal comes
+            msg = JointState(name=["joint_0", "joint_1", "joint_2", "joint_3"], position=[float(published)] * 4)
+            publisher.publish(msg)
+            published += 1
+            time.sleep(0.001)
+        process.send_signal(stop_signal)
+        _, stderr = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 0, stderr
+    assert "Traceback" not in stderr
+    with BagReader(bag_path) as bag:
+        counts = {t.name: t.message_count for t in bag.topics()}
+        positions = [m.message.position[0] for m in bag.messages([f"{namespace}/joint_states"])]
+    recorded = counts[f"{namespace}/joint_states"]
+    print(f"published {published}, recorded {recorded}")
+    assert recorded == len(positions) > 0.5 * published
+    # Nothing lost in between: only messages sent before DDS had matched both ends, or after the
+    # signal, may be missing.
+    assert positions == [positions[0] + i for i in range(recorded)]
+    assert positions[0] < 0.2 * published
+    assert set(counts) >= {f"{namespace}/{t}" for t in ("cycle_events", "joint_trajectory", "tcp_pose")}
+    info = yaml.safe_load((bag_path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["message_count"] == sum(counts.values())

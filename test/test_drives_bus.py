@@ -1,0 +1,369 @@
+"""DriveMaster against the simulated CiA 402 drives on a virtual bus: boot, playback, safety, garbage."""
+import time
+
+import can
+import numpy as np
+import pytest
+from drives_fixtures import MODEL, BusMonitor, RpdoRecorder, bridge, quintic_move, wait_until
+
+from par4_ros.codes import Code
+from par4_ros.drives import cia402
+from par4_ros.drives.cia402 import State
+from par4_ros.drives.master import BootError
+from par4_ros.drives.playback import JointTrajectory
+from par4_ros.drives.sim_drive import FastVirtualBus, send_garbage
+
+LIMITS = MODEL.limits
+STALL = 0.03  # s: a longer gap of the SYNC loop makes a tracking measurement meaningless
+
+
+def sim_position(drive):
+    with drive.lock:
+        return drive.q
+
+
+def enabled_states(master):
+    return all(d.state == State.OPERATION_ENABLED for d in master.drives)
+
+
+# -- boot ---------------------------------------------------------------------------------------
+def test_boot_configures_every_drive_and_leaves_them_disabled():
+    with bridge() as (master, sims):
+        recorder = RpdoRecorder(master)
+        for drive in sims.drives.values():
+            assert drive.mode == cia402.MODE_CSP
+            assert drive.interpolation_period == pytest.approx(0.002)
+            assert drive.heartbeat_time == pytest.approx(0.02)
+            assert drive.nmt_state == 0x05
+            assert [e[0] for e in drive.rpdo_layouts[0x200 + drive.node_id].entries] == [0x6040, 0x607A, 0x60B2]
+            assert [[e[0] for e in t.entries] for t in drive.tpdo_layouts] == [[0x6041, 0x6064, 0x6077], [0x606C]]
+        assert wait_until(lambda: all(d.tpdo_count > 5 and d.heartbeat_ok for d in master.drives))
+        snapshot = master.snapshot()
+        assert all(d.nmt_state == "OPERATIONAL" and d.mode_display == 8 for d in snapshot["drives"])
+        assert all(abs(d.position - 0.6) < 1e-6 for d in snapshot["drives"])
+        # Never enabled without an explicit enable: drives stay SWITCH_ON_DISABLED, no enable command sent.
+        time.sleep(0.05)
+        assert all(d.state == State.SWITCH_ON_DISABLED for d in master.drives)
+        assert recorder.records and all((words & 0x0F != 0x0F).all() for _, _, words, _ in recorder.records)
+        assert all(d.state == State.SWITCH_ON_DISABLED for d in sims.drives.values())
+        code, message = master.submit_trajectory(*quintic_move(master.commanded, [0.1] * 4, 0.2)[:2])
+        assert code == Code.DRIVE_FAULT and "not enabled" in message
+
+
+def test_missing_drive_is_reported_by_node_id_without_hanging():
+    start = time.monotonic()
+    with bridge(boot=False, sim_node_ids=[1, 2, 3], boot_timeout=0.2) as (master, sims):
+        with pytest.raises(BootError, match=r"\[4\]"):
+            master.boot()
+        assert time.monotonic() - start < 2.0
+        assert not master.booted and "4" in master.boot_error
+        ok, message = master.enable()
+        assert not ok and "not booted" in message
+        ok, message = master.reset_fault()  # retries the boot: still missing
+        assert not ok and "[4]" in message
+
+
+def test_misconfigured_rated_torque_fails_boot_with_the_drive_named():
+    with bridge(boot=False) as (master, sims):
+        master.scaling.rated_torque[2] = 5.0  # the master expects another motor on joint_2
+        with pytest.raises(BootError, match="node id 3.*0x6076"):
+            master.boot()
+
+
+# -- playback -----------------------------------------------------------------------------------
+def without_stalls(measure, attempts=6):
+    """Run measure(master, sims) -> result until a run sees no stall of this process (a stall of the
+    interpreter, frequent on a loaded 2-core machine, is what the benchmark measures, not the control)."""
+    for _ in range(attempts):
+        result, stalled = measure()
+        if not stalled:
+            return result
+        print("retrying: stalls of", stalled, "s")
+    pytest.skip("every attempt saw the interpreter stall for more than a SYNC period (machine too loaded)")
+
+
+def test_drives_follow_a_trajectory_and_hold_at_its_end():
+    def measure():
+        with bridge(enable=True) as (master, sims):
+            stalls = len(master.stats.stalls)
+            q0 = master.commanded.copy()
+            t, p, v, a = quintic_move(q0, [0.3, -0.2, 0.25, 0.1], 0.4)
+            reference = JointTrajectory(t, p, v, a)
+            start = time.monotonic() + 0.02
+            code, message = master.submit_trajectory(t, p, v, a, start_time=start)
+            assert code == Code.SUCCESS, message
+            errors = []
+            while time.monotonic() < start + 0.5:
+                now = time.monotonic()
+                actual = np.array([sim_position(d) for d in sims.drives.values()])
+                errors.append(np.max(np.abs(actual - reference.evaluate(now - start)[0])))
+                time.sleep(0.003)
+            assert wait_until(lambda: np.allclose([d.q for d in sims.drives.values()], p[-1], atol=1e-3), 1.0)
+            # Held at the end: the targets on the bus stay at the last point.
+            assert wait_until(lambda: np.allclose(master.commanded, p[-1], atol=1e-9), 0.5)
+            assert not master.faults and enabled_states(master)
+            assert master.stats.latencies  # the first RPDO of the trajectory was timed
+            return errors, [s for s in list(master.stats.stalls)[stalls:] if s > STALL]
+
+    errors = without_stalls(measure)
+    assert np.percentile(errors, 90) < 0.01, np.percentile(errors, [50, 90, 100])
+    assert np.max(errors) < 0.03
+
+
+def test_no_trajectory_holds_the_position_at_enable():
+    with bridge(enable=True) as (master, sims):
+        recorder = RpdoRecorder(master)
+        time.sleep(0.05)
+        counts = np.array([c for _, c, _, _ in recorder.records])
+        assert len(counts) > 5 and np.all(counts == counts[0])
+        assert np.allclose(master.scaling.counts_to_position(counts[0]), 0.6, atol=1e-6)
+
+
+def tracking_error(feedforward, torque_limit=0.0, delta=0.8, duration=0.15):
+    """(90th percentile of |reference - actual| inside the simulated drives during a fast move, peak
+    lag, overshoot beyond the goal)."""
+    def measure():
+        with bridge(enable=True, feedforward=feedforward, sim_torque_limit=[torque_limit] * 4,
+                    following_error_limit=0.5) as (master, sims):
+            stalls = len(master.stats.stalls)
+            q0 = master.commanded.copy()
+            t, p, v, a = quintic_move(q0, [delta] * 4, duration)
+            start = time.monotonic() + 0.02
+            code, message = master.submit_trajectory(t, p, v, a, start_time=start)
+            assert code == Code.SUCCESS, message
+            errors, overshoot = [], 0.0
+            while time.monotonic() < start + duration + 0.25:
+                for k, drive in enumerate(sims.drives.values()):
+                    with drive.lock:  # a consistent state, not one in the middle of an integration
+                        error, q = abs(drive.reference - drive.q), drive.q
+                    errors.append(error)
+                    overshoot = max(overshoot, (q - p[-1, k]) * np.sign(delta))
+                time.sleep(0.001)
+            assert not master.faults, master.faults
+            errors = np.array(errors[: len(errors) * 2 // 3])  # the move itself, not the rest after it
+            return (np.percentile(errors, 90), np.max(errors), overshoot), \
+                [s for s in list(master.stats.stalls)[stalls:] if s > STALL]
+
+    return without_stalls(measure)
+
+
+def test_feedforward_reduces_following_error():
+    # 0.8 rad in 0.1 s: up to 460 rad/s^2, 38 N.m of inertial torque the position loop alone must build.
+    without, _, _ = tracking_error("none", duration=0.1)
+    with_ff, _, _ = tracking_error("actuator", duration=0.1)
+    assert with_ff < 0.5 * without, (with_ff, without)
+
+
+def test_torque_limit_causes_lag_then_overshoot():
+    # The paper's Fig. 9: when the motors saturate the arm falls behind, then overshoots the goal.
+    _, _, overshoot_free = tracking_error("actuator")
+    _, lag, overshoot_saturated = tracking_error("actuator", torque_limit=15.0)
+    assert lag > 0.01
+    assert overshoot_saturated > 0.005 and overshoot_saturated > 5 * max(overshoot_free, 1e-4), \
+        (overshoot_saturated, overshoot_free)
+
+
+def test_trajectory_checks():
+    with bridge(enable=True) as (master, sims):
+        q0 = master.commanded.copy()
+        t, p, v, a = quintic_move(q0, [1.2] * 4, 0.3)  # beyond joint_position_max 1.5 and fast
+        code, message = master.submit_trajectory(t, p, v, a)
+        assert code == Code.JOINT_LIMITS and ("outside" in message or "speed" in message)
+        t, p, v, a = quintic_move(q0 + 0.1, [0.1] * 4, 0.3)  # does not start at the held position
+        code, message = master.submit_trajectory(t, p, v, a)
+        assert code == Code.JOINT_LIMITS and "starts" in message
+        code, message = master.submit_trajectory([0, 0.1], [[0.6, 0.6, 0.6]] * 2)
+        assert code == Code.INVALID_INPUT
+        code, message = master.submit_trajectory([0, 0.1], [[0.6, 0.6, 0.6, np.nan]] * 2)
+        assert code == Code.INVALID_INPUT
+        t, p, v, a = quintic_move(q0, [0.05] * 4, 0.1)
+        code, message = master.submit_trajectory(t, p, v, a, start_time=time.monotonic() - 1.0)
+        assert code == Code.SUCCESS and "late" in message and master.stats.trajectories_late == 1
+        assert master.stats.trajectories_rejected == 4 and not master.faults
+
+
+def test_random_trajectories_never_put_unsafe_setpoints_on_the_bus():
+    rng = np.random.default_rng(7)
+    with bridge(enable=True) as (master, sims):
+        monitor = BusMonitor(master.config.channel, master.config.node_ids)
+        accepted = 0
+        for _ in range(25):
+            q0 = master._expected_position(time.monotonic() + 0.01)
+            n = int(rng.integers(2, 12))
+            times = np.sort(rng.uniform(0.0, 0.15, n)) + np.arange(n) * 1e-3
+            positions = q0 + np.cumsum(rng.normal(0, 0.3, (n, 4)), axis=0) * (rng.random() < 0.7)
+            positions[0] = q0 + rng.normal(0, 0.01, 4)
+            velocities = rng.normal(0, 3, (n, 4)) if rng.random() < 0.5 else None
+            code, _ = master.submit_trajectory(times, positions, velocities, None,
+                                               start_time=time.monotonic() + rng.uniform(-0.01, 0.03))
+            accepted += code == Code.SUCCESS
+            time.sleep(float(rng.uniform(0.0, 0.03)))
+        time.sleep(0.2)
+        rpdos = monitor.rpdos()
+        monitor.close()
+        assert accepted >= 3 and len(rpdos) > 100
+        per_drive = [[] for _ in range(4)]
+        for k, _, target, _ in rpdos:
+            per_drive[k].append(target)
+        one_count = 1.0 / master.scaling.counts_per_radian
+        for k in range(4):
+            q = master.scaling.counts_to_position(np.array([[c] * 4 for c in per_drive[k]]))[:, k]
+            assert np.all(q >= LIMITS.position_min - one_count[k]) and np.all(q <= LIMITS.position_max + one_count[k])
+            assert np.max(np.abs(np.diff(q))) <= master.config.max_step_per_period + 2 * one_count[k]
+
+
+def test_limit_clips_any_setpoint():
+    rng = np.random.default_rng(3)
+    with bridge(boot=False) as (master, sims):
+        master.commanded = np.full(4, 0.6)
+        for _ in range(2000):
+            request = rng.normal(0.6, 2.0, 4)
+            previous = master.commanded.copy()
+            limited = master._limit(request)
+            assert np.all(limited >= LIMITS.position_min) and np.all(limited <= LIMITS.position_max)
+            assert np.all(np.abs(limited - previous) <= master.config.max_step_per_period + 1e-12)
+            master.commanded = limited
+
+
+# -- safety -------------------------------------------------------------------------------------
+def quick_stop_tick(recorder, after_tick, drives=(0, 1, 2, 3)):
+    return recorder.first_tick(lambda counts, words: all(words[k] == cia402.CW_QUICK_STOP for k in drives), after_tick)
+
+
+def latch(master, text):
+    for tick, when, cause in list(master.fault_log):
+        if text in cause:
+            return tick, cause
+    return None, None
+
+
+def assert_recovers(master, sims):
+    ok, message = master.reset_fault()
+    assert ok, message
+    ok, message = master.enable()
+    assert ok, message
+    assert enabled_states(master) and not master.faults, ([d.state.name for d in master.drives], master.faults)
+
+
+def test_stale_tpdos_quick_stop_and_recovery():
+    with bridge(enable=True) as (master, sims):
+        recorder = RpdoRecorder(master)
+        stalls = len(master.stats.stalls)
+        frozen_at = master._tick
+        sims.freeze_tpdos(2)
+        assert wait_until(lambda: master.faults, 1.0)
+        tick, cause = latch(master, "no TPDO")
+        assert "drive 2 (joint_1)" in cause
+        n = master.config.tpdo_stale_periods
+        grace = n if len(master.stats.stalls) > stalls else 0  # after a stall of this process
+        assert tick - frozen_at <= n + 3 + grace
+        assert quick_stop_tick(recorder, frozen_at) - tick <= 2
+        assert wait_until(lambda: all(d.state == State.SWITCH_ON_DISABLED for d in sims.drives.values() if d.node_id != 2))
+        ok, message = master.reset_fault()
+        assert not ok and "no TPDO" in message  # the cause is still there
+        sims.freeze_tpdos(2, False)
+        time.sleep(0.02)
+        assert_recovers(master, sims)
+
+
+def test_heartbeat_loss_quick_stop_and_recovery():
+    with bridge(enable=True) as (master, sims):
+        recorder = RpdoRecorder(master)
+        sims.set_heartbeat(4, False)
+        assert wait_until(lambda: master.faults, 1.0)
+        tick, cause = latch(master, "heartbeat")
+        assert cause is not None and "drive 4 (joint_3)" in cause
+        assert quick_stop_tick(recorder, tick - 1) - tick <= 2
+        ok, message = master.enable()
+        assert not ok and "reset_fault" in message
+        sims.set_heartbeat(4, True)
+        time.sleep(0.05)
+        assert_recovers(master, sims)
+
+
+def test_emcy_quick_stops_all_drives_and_recovers():
+    with bridge(enable=True) as (master, sims):
+        recorder = RpdoRecorder(master)
+        stalls = len(master.stats.stalls)
+        injected_at = master._tick
+        sims.inject_fault(3, 0x7305)
+        assert wait_until(lambda: master.faults, 1.0)
+        tick, cause = latch(master, "EMCY")
+        assert "drive 3 (joint_2)" in cause and "incremental sensor" in cause and "0x7305" in cause
+        stop = quick_stop_tick(recorder, injected_at, drives=(0, 1, 3))
+        assert stop - injected_at <= 2 or len(master.stats.stalls) > stalls
+        assert stop - tick <= 2
+        assert master.drives[2].last_emcy_code == 0x7305
+        assert wait_until(lambda: sims.drives[3].state == State.FAULT and all(
+            d.state == State.SWITCH_ON_DISABLED for d in sims.drives.values() if d.node_id != 3))
+        assert_recovers(master, sims)  # fault reset edge clears the drive's fault
+
+
+def test_following_error_quick_stop():
+    with bridge(enable=True) as (master, sims):
+        recorder = RpdoRecorder(master)
+        sims.drives[1].motor.torque_limit = 0.1  # cannot hold the arm against gravity: it sags
+        assert wait_until(lambda: master.faults, 2.0)
+        tick, cause = latch(master, "following error")
+        assert cause is not None and "drive 1 (joint_0)" in cause, list(master.fault_log)
+        assert quick_stop_tick(recorder, tick - 1, drives=(1, 2, 3)) - tick <= 2
+        sims.drives[1].motor.torque_limit = 70.0
+        assert_recovers(master, sims)
+
+
+def test_failed_send_quick_stop_and_recovery():
+    with bridge(enable=True) as (master, sims):
+        recorder = RpdoRecorder(master)
+        before = master._tick
+        master.bus.fail_sends(1)
+        assert wait_until(lambda: master.faults, 1.0)
+        tick, cause = latch(master, "send failed")
+        assert cause is not None and "injected send failure" in cause
+        assert quick_stop_tick(recorder, before) - tick <= 2
+        assert master.stats.send_failures == 1
+        assert_recovers(master, sims)
+
+
+def test_halt_and_re_enable():
+    with bridge(enable=True) as (master, sims):
+        ok, _ = master.halt()
+        assert ok and wait_until(lambda: all(d.state == State.SWITCH_ON_DISABLED for d in sims.drives.values()))
+        assert not master.faults
+        ok, message = master.enable()
+        assert ok, message
+        master.disable()
+        assert wait_until(lambda: all(d.state == State.SWITCH_ON_DISABLED for d in sims.drives.values()))
+
+
+def test_ten_thousand_random_frames_are_counted_and_ignored():
+    rng = np.random.default_rng(11)
+    with bridge(enable=False, tpdo_stale_periods=50, heartbeat_timeout=0.5) as (master, sims):
+        ids = master.config.node_ids
+        # Frames the drives act on (NMT, SYNC, their RPDOs and SDO requests) would command them; every
+        # other id is fair game. Ids the master consumes get wrong lengths: malformed, not plausible.
+        avoid = {0x000, 0x080} | {0x200 + n for n in ids} | {0x600 + n for n in ids}
+        consumed = {base + n: size for n in ids for base, size in ((0x180, 8), (0x280, 4), (0x700, 1), (0x080, 8), (0x580, 8))}
+        rogue = FastVirtualBus(channel=master.config.channel)
+        before_unknown, before_malformed = master.stats.unknown_frames, master.stats.malformed_frames
+        sent = 0
+        while sent < 10_000:
+            cob_id = int(rng.integers(1, 0x800))
+            if cob_id in avoid:
+                continue
+            length = int(rng.integers(0, 9))
+            if cob_id in consumed and length == consumed[cob_id]:
+                length = (length + 1) % 9
+            rogue.send(can.Message(arbitration_id=cob_id, data=rng.integers(0, 256, length).astype(np.uint8).tobytes(),
+                                   is_extended_id=False))
+            sent += 1
+        rogue.shutdown()
+        counted = lambda: (master.stats.unknown_frames - before_unknown) + (master.stats.malformed_frames - before_malformed)  # noqa: E731
+        assert wait_until(lambda: counted() >= sent, 5.0), counted()
+        assert counted() == sent
+        assert master.stats.malformed_frames - before_malformed > 50  # about 20 of 2040 ids are consumed ones
+        # Still working: the master's threads run, the drives answer, and they can be enabled.
+        assert master._rx_thread.is_alive() and master._sync_thread.is_alive()
+        if master.faults:
+            master.reset_fault()
+        ok, message = master.enable()
+        assert ok, message

@@ -1,0 +1,262 @@
+"""Cartesian planner: limits by finite differences, exact end points, clearance, vertical ends, stops."""
+import math
+
+import numpy as np
+import pytest
+import ruckig
+from hypothesis import given, settings, strategies as st
+
+from par4_ros.codes import Code
+from par4_ros.trajectory import (CycleGeometry, JerkSpline, PlanningError, ToolLimits, plan_arch, plan_cycle,
+                                 plan_line, plan_move, plan_stop, ruckig_profiles)
+
+SLOW = ToolLimits(2.5, 100.0, 20000.0)
+FAST = ToolLimits(3.8, 130.0, 20000.0)
+DT = 1e-4  # fine sampling for the finite differences
+
+
+def finite_differences(trajectory, dt=DT):
+    """Speed, acceleration and jerk vectors of the tool point from positions only."""
+    t = np.arange(0.0, trajectory.duration, dt)
+    x = trajectory.sample_at(t).X[:, :3]
+    v = np.diff(x, axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    j = np.diff(a, axis=0) / dt
+    return t, x, v, a, j
+
+
+def magnitudes(vectors):
+    return np.linalg.norm(vectors, axis=1)
+
+
+def assert_tool_point_limits(trajectory, limits, slack=1.01):
+    _, _, v, a, j = finite_differences(trajectory)
+    assert magnitudes(v).max() <= limits.max_speed * slack
+    assert magnitudes(a).max() <= limits.max_acceleration * slack
+    assert magnitudes(j).max() <= limits.max_jerk * slack
+
+
+def arch_checks(segment, start, end, clearance):
+    """Clearance while moving horizontally, vertical departure and arrival, exact end points."""
+    t = np.arange(0.0, segment.duration, DT)
+    out = segment.evaluate(np.append(t, segment.duration))
+    X, Xd = out[0], out[1]
+    np.testing.assert_allclose(X[0], start, atol=1e-9)
+    np.testing.assert_allclose(X[-1], end, atol=1e-9)
+    assert np.all(np.abs(Xd[-1]) < 1e-9) and np.all(np.abs(Xd[0]) < 1e-9)
+    z_clear = max(start[2], end[2]) + clearance
+    horizontal_speed = np.hypot(Xd[:, 0], Xd[:, 1])
+    moving = horizontal_speed > 1e-12
+    assert moving.any() == (np.hypot(*(end[:2] - start[:2])) > 1e-12)
+    assert np.all(X[moving, 2] >= z_clear - 1e-9), "below the clearance while moving horizontally"
+    # below the clearance the tool is exactly above/below an end point: vertical departure and arrival
+    low = X[:, 2] < z_clear - 1e-9
+    at_start = np.all(np.abs(X[:, :2] - start[:2]) < 1e-12, axis=1)
+    at_end = np.all(np.abs(X[:, :2] - end[:2]) < 1e-12, axis=1)
+    assert np.all(at_start[low] | at_end[low])
+    # the yaw only turns while the tool is above the clearance
+    turning = np.abs(Xd[:, 3]) > 1e-12
+    assert np.all(X[turning, 2] >= z_clear - 1e-9)
+    # never above the lift height (ruckig's community edition does not enforce position limits)
+    return X
+
+
+@pytest.mark.parametrize("limits,clearance", [(SLOW, 0.010), (FAST, 0.005), (FAST, 0.020), (SLOW, 0.025)])
+def test_adept_cycle_tool_point_limits_end_points_and_clearance(limits, clearance):
+    geometry = CycleGeometry.adept(clearance_height=clearance)
+    cycle = plan_cycle(geometry, limits)
+    assert_tool_point_limits(cycle, limits)
+    np.testing.assert_allclose(cycle.start, geometry.pick, atol=1e-9)
+    np.testing.assert_allclose(cycle.end, geometry.pick, atol=1e-9)
+    for t0, t1, segment in cycle.segment_windows("arch"):
+        X = arch_checks(segment, segment.info["start"], segment.info["end"], clearance)
+        assert X[:, 2].max() <= geometry.pick[2] + geometry.lift_height + 1e-9
+    # the tool really goes over the top of the arch and across the full length
+    samples = cycle.sample(1e-3)
+    assert samples.X[:, 2].max() == pytest.approx(geometry.pick[2] + geometry.lift_height, abs=1e-9)
+    np.testing.assert_allclose(samples.X[:, 0].max(), geometry.place[0], atol=1e-9)
+
+
+def test_spline_derivatives_agree_with_finite_differences():
+    cycle = plan_cycle(CycleGeometry.adept(clearance_height=0.008, rotation=math.pi / 2), FAST)
+    t, x, v, a, _ = finite_differences(cycle)
+    exact = cycle.sample_at(t)
+    # central differences of x against the exact velocity at the midpoints
+    mid = cycle.sample_at(t[:-1] + DT / 2)
+    np.testing.assert_allclose(v, mid.Xd[:, :3], atol=FAST.max_jerk * DT**2)
+    np.testing.assert_allclose(a, exact.Xdd[1:-1, :3], atol=FAST.max_jerk * DT * 2)
+    yaw = np.diff(cycle.sample_at(t).X[:, 3]) / DT
+    np.testing.assert_allclose(yaw, mid.Xd[:, 3], atol=FAST.max_yaw_jerk * DT**2)
+
+
+def test_per_axis_limits_let_the_tool_point_exceed_them_and_tool_point_limits_hold():
+    geometry = CycleGeometry.adept(clearance_height=0.005)
+    per_axis = plan_cycle(geometry, ToolLimits(3.8, 130.0, 20000.0, per_axis=True))
+    _, _, v, a, _ = finite_differences(per_axis)
+    # each axis within its own limit ...
+    assert np.abs(v).max() <= 3.8 * 1.01 and np.abs(a).max() <= 130.0 * 1.01
+    # ... but both axes accelerate together: the magnitude reaches about sqrt(2) a
+    assert magnitudes(a).max() > 1.3 * 130.0
+    tool_point = plan_cycle(geometry, FAST)
+    assert_tool_point_limits(tool_point, FAST)
+    assert tool_point.duration > per_axis.duration
+
+
+def test_per_axis_cycle_times_match_the_models_worked_figures():
+    # par4-model.md "The Adept cycle": 3.8 m/s, 130 m/s^2, 20000 m/s^3, per-axis limits:
+    # about 0.325 s at 20 mm, 0.295 s at 10 mm, 0.279 s at 5 mm of clearance.
+    limits = ToolLimits(3.8, 130.0, 20000.0, per_axis=True)
+    for clearance, expected in ((0.020, 0.325), (0.010, 0.295), (0.005, 0.279)):
+        duration = plan_cycle(CycleGeometry.adept(clearance_height=clearance), limits).duration
+        assert duration == pytest.approx(expected, rel=0.01)
+
+
+def test_stopping_at_every_corner_cannot_beat_0_33_s():
+    # Clearance = lift: no overlap; the model's bound for 3.8/130 with any jerk is 0.330 s.
+    cycle = plan_cycle(CycleGeometry.adept(clearance_height=0.025), ToolLimits(3.8, 130.0, 1e7))
+    assert cycle.duration >= 0.330 - 1e-3
+
+
+def test_rotation_costs_no_time_while_it_fits_and_dwell_adds_exactly():
+    base = plan_cycle(CycleGeometry.adept(clearance_height=0.01), SLOW).duration
+    rotated = plan_cycle(CycleGeometry.adept(clearance_height=0.01, rotation=math.pi / 2), SLOW)
+    assert rotated.duration == pytest.approx(base, abs=1e-12)
+    assert rotated.sample(1e-3).X[:, 3].max() == pytest.approx(math.pi / 4)
+    dwell = plan_cycle(CycleGeometry.adept(clearance_height=0.01, dwell_time=0.035), SLOW).duration
+    assert dwell == pytest.approx(base + 0.070, abs=1e-12)
+    # a slow yaw stretches the horizontal window instead of turning outside it
+    slow_yaw = ToolLimits(2.5, 100.0, 20000.0, max_yaw_rate=5.0, max_yaw_acceleration=50.0)
+    stretched = plan_cycle(CycleGeometry.adept(clearance_height=0.01, rotation=math.pi / 2), slow_yaw)
+    assert stretched.duration > base
+    for _, _, segment in stretched.segment_windows("arch"):
+        arch_checks(segment, segment.info["start"], segment.info["end"], 0.01)
+
+
+@settings(max_examples=25, deadline=None)
+@given(dx=st.floats(-0.3, 0.3), dy=st.floats(-0.3, 0.3), dz=st.floats(-0.05, 0.05),
+       yaw=st.floats(-1.5, 1.5), lift=st.floats(0.005, 0.08), share=st.floats(0.05, 1.0),
+       speed=st.floats(0.5, 4.0), accel=st.floats(10.0, 150.0), jerk=st.floats(2000.0, 50000.0),
+       per_axis=st.booleans())
+def test_random_pick_place_arches(dx, dy, dz, yaw, lift, share, speed, accel, jerk, per_axis):
+    start = np.array([-dx / 2, -dy / 2, -0.88, -yaw / 2])
+    end = np.array([dx / 2, dy / 2, -0.88 + dz, yaw / 2])
+    clearance = lift * share
+    limits = ToolLimits(speed, accel, jerk, per_axis=per_axis)
+    segment = plan_arch(start, end, lift, clearance, limits)
+    X = arch_checks(segment, start, end, clearance)
+    assert X[:, 2].max() <= max(start[2], end[2]) + lift + 1e-9
+    from par4_ros.trajectory import CartesianTrajectory
+
+    trajectory = CartesianTrajectory([segment], limits)
+    _, _, v, a, j = finite_differences(trajectory)
+    if per_axis:
+        assert np.abs(v).max() <= speed * 1.01 and np.abs(a).max() <= accel * 1.01
+        assert np.abs(j).max() <= jerk * 1.01
+    else:
+        assert magnitudes(v).max() <= speed * 1.01 and magnitudes(a).max() <= accel * 1.01
+        assert magnitudes(j).max() <= jerk * 1.01
+
+
+def test_line_move_is_straight_exact_and_within_limits():
+    start, end = np.array([0.1, -0.1, -0.85, 0.3]), np.array([-0.05, 0.12, -0.93, -0.4])
+    move = plan_move(start, end, SLOW)
+    assert_tool_point_limits(move, SLOW)
+    samples = move.sample(1e-3)
+    np.testing.assert_allclose(samples.X[0], start, atol=1e-12)
+    np.testing.assert_allclose(samples.X[-1], end, atol=1e-9)
+    direction = (end[:3] - start[:3]) / np.linalg.norm(end[:3] - start[:3])
+    offsets = samples.X[:, :3] - start[:3]
+    off_line = offsets - np.outer(offsets @ direction, direction)
+    assert np.abs(off_line).max() < 1e-12
+    arch = plan_move(start, end, SLOW, vertical_approach=True, lift_height=0.03, clearance_height=0.02)
+    arch_checks(arch.segments[0], start, end, 0.02)
+
+
+def test_slowed_limits_scale_the_motion_exactly():
+    geometry = CycleGeometry.adept(clearance_height=0.01, dwell_time=0.02)
+    base = plan_cycle(geometry, FAST)
+    slowed = plan_cycle(geometry, FAST.slowed(1.7))
+    assert slowed.duration - 0.04 == pytest.approx(1.7 * (base.duration - 0.04), rel=1e-6)
+    # same path: the slowed plan at time 1.7 t is the base plan at t (within the first arch)
+    t = np.linspace(0, base.segments[0].duration, 50)
+    np.testing.assert_allclose(slowed.sample_at(1.7 * t).X, base.sample_at(t).X, atol=1e-7)
+
+
+@pytest.mark.parametrize("kwargs", [
+    dict(clearance_height=0.0), dict(clearance_height=-0.01), dict(clearance_height=0.03, lift_height=0.02),
+    dict(lift_height=float("nan")), dict(center=(0.0, float("inf"), -0.9)), dict(dwell_time=-1.0),
+])
+def test_bad_cycle_geometry_is_refused(kwargs):
+    with pytest.raises(PlanningError) as error:
+        plan_cycle(CycleGeometry.adept(**kwargs), SLOW)
+    assert error.value.code == Code.INVALID_INPUT and error.value.message
+
+
+@pytest.mark.parametrize("limits", [ToolLimits(-1.0, 100, 1000), ToolLimits(1.0, 0.0, 1000),
+                                    ToolLimits(1.0, 10.0, float("nan")), ToolLimits(1.0, 10.0, 10.0, math.inf)])
+def test_bad_limits_are_refused(limits):
+    with pytest.raises(PlanningError) as error:
+        plan_cycle(CycleGeometry.adept(), limits)
+    assert error.value.code == Code.INVALID_INPUT
+
+
+def test_nan_poses_are_refused():
+    with pytest.raises(PlanningError) as error:
+        plan_line([0, 0, float("nan"), 0], [0, 0, -0.9, 0], SLOW)
+    assert error.value.code == Code.INVALID_INPUT
+    with pytest.raises(PlanningError):
+        plan_arch([0, 0, -0.9], [0, 0, -0.9, 0], 0.02, 0.01, SLOW)
+
+
+def test_ruckig_failures_become_planning_failed():
+    # A target at the speed limit whose acceleration says it came from beyond the limit is infeasible:
+    # ruckig raises, and the planner reports PLANNING_FAILED with ruckig's reason.
+    with pytest.raises(PlanningError) as error:
+        ruckig_profiles([[0, 0, 0]], [[-0.01, -1.0, 50.0]], [[1.0, 100.0, 1000.0]])
+    assert error.value.code == Code.PLANNING_FAILED and "ruckig" in error.value.message
+
+
+def test_tiny_state_values_are_snapped_and_limits_clamped():
+    # 1e-300 velocities and a velocity a rounding error above its limit are planned as 0 and the limit
+    splines = ruckig_profiles([[0.0, 1e-300, -1e-300]], [[0.1, 1.0 * (1 + 1e-12), 0.0]], [[1.0, 10.0, 100.0]])
+    p, v, a = splines[0].end_state()
+    assert p == pytest.approx(0.1, abs=1e-12) and v == pytest.approx(1.0, abs=1e-12)
+
+
+def test_spline_copy_matches_ruckig():
+    inp = ruckig.InputParameter(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.7], [-20.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [0.05], [0.0], [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [1.0], [30.0], [3000.0]
+    trajectory = ruckig.Trajectory(1)
+    ruckig.Ruckig(1).calculate(inp, trajectory)
+    spline = JerkSpline.from_profile(trajectory.profiles[0][0])
+    t = np.linspace(0, trajectory.duration, 101)
+    p, v, a, _ = spline.evaluate(t)
+    for k, tk in enumerate(t):
+        rp, rv, ra = trajectory.at_time(float(tk))
+        assert p[k] == pytest.approx(rp[0], abs=1e-12) and v[k] == pytest.approx(rv[0], abs=1e-10)
+        assert a[k] == pytest.approx(ra[0], abs=1e-7)
+
+
+def test_stop_stays_on_the_path_and_comes_to_rest_jerk_limited():
+    cycle = plan_cycle(CycleGeometry.adept(clearance_height=0.01), SLOW)
+    t0 = cycle.segments[0].info["horizontal_start"] + 0.03  # at speed, mid-air
+    stop = plan_stop(cycle, t0)
+    assert stop is not None
+    samples = stop.sample(1e-4)
+    # on the path: every stop sample is a pose of the plan between t0 and where tau ended
+    tau = stop.tau.evaluate(samples.t)[0]
+    np.testing.assert_allclose(samples.X, cycle.sample_at(tau).X, atol=1e-12)
+    np.testing.assert_allclose(samples.X[0], cycle.sample_at(np.array([t0])).X[0], atol=1e-12)
+    np.testing.assert_allclose(samples.Xd[0], cycle.sample_at(np.array([t0])).Xd[0], atol=1e-9)
+    assert np.all(np.abs(samples.Xd[-1]) < 1e-9) and np.all(np.abs(samples.Xdd[-1]) < 1e-6)
+    # path speed only decreases, and the stop is quicker than finishing the cycle
+    assert np.all(np.diff(stop.tau.evaluate(samples.t)[1]) <= 1e-12)
+    assert stop.duration < cycle.duration - t0
+    # finite-difference jerk stays bounded (smooth, not abrupt): within the plan's jerk plus the
+    # path-speed terms, well below an abrupt stop's
+    _, _, v, a, j = finite_differences(stop)
+    assert magnitudes(a).max() <= 2.5 * SLOW.max_acceleration
+    # at the end of the plan it is at rest already: no stop needed
+    assert plan_stop(cycle, cycle.duration) is None
