@@ -21,7 +21,8 @@
     max_step_per_period: 0.07   # rad at the arm per SYNC period (35 rad/s at 500 Hz, above the 30 rad/s limit)
     start_tolerance: 0.02       # rad: a trajectory must start this close to the commanded position
     enable_timeout: 1.0         # s for the drives to reach OPERATION_ENABLED after `enable`
-    feedforward: actuator       # torque feed-forward: none, actuator (I_act qdd + arm gravity), full (Par4Dynamics)
+    feedforward: actuator       # torque feed-forward: none; actuator (the decoupled I qdd + b qd - gravity of each
+                                # arm, what the simulated drives model); full (Par4Dynamics per point, for a real robot)
     quick_stop_deceleration: 500.0  # rad/s^2 at the arm, written to the drives (0x6085)
     drives:                     # per joint, joint_0..joint_3
       encoder_resolution: [1048576, 1048576, 1048576, 1048576]  # counts per motor revolution (20 bit)

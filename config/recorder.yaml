@@ -2,7 +2,7 @@
 # Topic names are relative (the node's namespace applies); absolute names (/diagnostics) are kept.
 # topic_types pairs with topics: a type lets the recorder subscribe before the publisher exists (no
 # lost first messages); an empty entry means "take the type from the ROS graph once it appears".
-cycle_recorder:
+/**:
   ros__parameters:
     topics: [joint_states, joint_trajectory, reference_pose, tcp_pose, drive_states, cycle_events, cycle_metrics]
     topic_types:

@@ -28,11 +28,10 @@ def generate_launch_description():
         DeclareLaunchArgument("namespace", default_value=""),
         DeclareLaunchArgument("channel", default_value="can0", description="SocketCAN interface"),
         DeclareLaunchArgument("record", default_value="false"),
-        DeclareLaunchArgument("bag_dir", default_value="par4_bags"),
         node("kinematics"),
         node("trajectory"),
         node("can_bridge", {"simulate": False, "interface": "socketcan",
                             "channel": LaunchConfiguration("channel")}),
-        node("cycle_recorder", {"output_dir": LaunchConfiguration("bag_dir")},
-             condition=IfCondition(LaunchConfiguration("record"))),
+        # Bags go to par4_cycles_<date-time> in the working directory, as `ros2 bag record` does.
+        node("cycle_recorder", condition=IfCondition(LaunchConfiguration("record"))),
     ])

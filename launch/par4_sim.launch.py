@@ -1,6 +1,6 @@
 """The whole simulated Par4: kinematics, trajectory, can_bridge (simulated CiA 402 drives) and the recorder.
 
-    ros2 launch par4_ros par4_sim.launch.py [namespace:=robot1] [record:=true] [bag_dir:=/tmp/par4_bags]
+    ros2 launch par4_ros par4_sim.launch.py [namespace:=robot1] [record:=true]
 
 DDS discovery stays on this host (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless the environment
 already says otherwise. Enable the drives with `ros2 service call /<ns>/enable std_srvs/srv/Trigger`.
@@ -27,12 +27,11 @@ def generate_launch_description():
     return LaunchDescription([
         DeclareLaunchArgument("namespace", default_value="", description="namespace of this robot's stack"),
         DeclareLaunchArgument("record", default_value="true", description="start cycle_recorder"),
-        DeclareLaunchArgument("bag_dir", default_value="par4_bags", description="where bags are written"),
         SetEnvironmentVariable("ROS_AUTOMATIC_DISCOVERY_RANGE",
                                os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")),
         node("kinematics"),
         node("trajectory"),
         node("can_bridge", {"simulate": True}),
-        node("cycle_recorder", {"output_dir": LaunchConfiguration("bag_dir")},
-             condition=IfCondition(LaunchConfiguration("record"))),
+        # Bags go to par4_cycles_<date-time> in the working directory, as `ros2 bag record` does.
+        node("cycle_recorder", condition=IfCondition(LaunchConfiguration("record"))),
     ])

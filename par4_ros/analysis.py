@@ -28,7 +28,7 @@ from .bag import BagError, BagReader
 from .model import Par4Model
 
 STANDARD_GRAVITY = 9.80665
-CYCLE_START, CYCLE_END = 1, 2
+CYCLE_START, CYCLE_END, RUN_END = 1, 2, 3
 PLAN_TOPICS = ("joint_trajectory", "reference_pose")
 REQUIRED = ("cycle_events", "joint_states")
 TOPICS = ("cycle_events", "joint_states", "joint_trajectory", "reference_pose", "tcp_pose", "cycle_metrics")
@@ -138,10 +138,14 @@ def load_run(path: str | pathlib.Path, namespace: str | None = None, model: Par4
                                 f"{chosen_ns} (the bag has: {present})")
         data = bag.read(topics.values())
 
-    marks = _cycle_marks(data.get(topics["cycle_events"], []))
+    events = data.get(topics["cycle_events"], [])
+    marks = _cycle_marks(events)
     if not marks:
+        ends = [e.message for e in events if int(e.message.event) == RUN_END]
+        why = (f"; the run ended with code {int(ends[-1].code.val)}: {ends[-1].code.message}"
+               if ends and int(ends[-1].code.val) != 1 else "")
         raise AnalysisError(f"{path}: {topics['cycle_events']} holds no complete cycle "
-                            "(no CYCLE_START followed by CYCLE_END)")
+                            f"(no CYCLE_START followed by CYCLE_END){why}")
     measured = _measured(data.get(topics["joint_states"], []), joint_names, topics["joint_states"])
     plan = None
     if "joint_trajectory" in topics and data.get(topics["joint_trajectory"]):
@@ -189,7 +193,7 @@ def _measured(items, joint_names, topic) -> Measured:
     if len(times) < 2:
         raise AnalysisError(f"{topic}: fewer than 2 usable joint states")
     t = np.asarray(times)
-    order = np.argsort(t, kind="stable")
+    _, order = np.unique(t, return_index=True)   # sorted, one sample per instant
     effort = np.asarray(efforts)[order]
     return Measured(t[order], np.asarray(positions)[order], effort if np.isfinite(effort).any() else None)
 
@@ -247,6 +251,8 @@ def _plan_from_poses(items) -> Plan:
         rows.append((_stamp(msg.header, item.log_time_ns), p.x, p.y, p.z, yaw))
     rows.sort()
     array = np.asarray(rows, dtype=float)
+    _, first = np.unique(array[:, 0], return_index=True)   # one pose per instant (cycles share ends)
+    array = array[first]
     X = array[:, 1:].copy()
     X[:, 3] = np.unwrap(X[:, 3])
     return Plan(array[:, 0], None, None, None, X=X, source="reference_pose")
@@ -307,7 +313,7 @@ class AnalysisResult:
 class AnalysisSettings:
     settle_tolerance: float = 0.5e-3   # m: the measured tool point has arrived within this distance
     approach_distance: float = 0.030   # m: the last stretch before an end point checked for overshoot
-    max_delay: float = 0.100           # s: tracking delays searched in [0, max_delay]
+    max_delay: float = 0.250           # s: tracking delays searched in [0, max_delay]
 
     def __post_init__(self) -> None:
         for name in ("settle_tolerance", "approach_distance", "max_delay"):
@@ -337,24 +343,35 @@ def _interp(t_new: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 
 def _tracking_delay(t_meas, q_meas, t_plan, q_plan, max_delay) -> float:
-    """Shift tau in [0, max_delay] minimising the RMS of q_meas(t) - q_plan(t - tau) (parabolic refine)."""
+    """Shift tau in [0, max_delay] minimising the mean square of q_meas(t) - q_plan(t - tau).
+
+    A 1 ms grid over the whole range, a 0.05 ms grid around its best, then a parabola through
+    the three best points."""
     if t_meas.size < 3:
         return math.nan
-    step = 0.25e-3
-    shifts = np.arange(0.0, max_delay + step / 2, step)
-    costs = np.empty(shifts.size)
-    for index, tau in enumerate(shifts):
-        error = _interp(t_meas - tau, t_plan, q_plan) - q_meas
-        costs[index] = np.nanmean(error ** 2) if np.isfinite(error).any() else np.inf
-    best = int(np.argmin(costs))
-    if not np.isfinite(costs[best]):
+
+    def costs(shifts):
+        values = np.empty(shifts.size)
+        for index, tau in enumerate(shifts):
+            error = _interp(t_meas - tau, t_plan, q_plan) - q_meas
+            values[index] = np.nanmean(error ** 2) if np.isfinite(error).any() else np.inf
+        return values
+
+    coarse = np.arange(0.0, max_delay + 0.5e-3, 1e-3)
+    coarse_costs = costs(coarse)
+    if not np.isfinite(coarse_costs).any():
         return math.nan
-    if 0 < best < shifts.size - 1:
-        c0, c1, c2 = costs[best - 1:best + 2]
+    centre = coarse[int(np.argmin(coarse_costs))]
+    step = 0.05e-3
+    fine = np.clip(np.arange(centre - 1e-3, centre + 1e-3 + step / 2, step), 0.0, max_delay)
+    fine_costs = costs(fine)
+    best = int(np.argmin(fine_costs))
+    if 0 < best < fine.size - 1 and fine[best - 1] < fine[best] < fine[best + 1]:
+        c0, c1, c2 = fine_costs[best - 1:best + 2]
         curvature = c0 - 2 * c1 + c2
         if curvature > 0:
-            return float(shifts[best] + 0.5 * step * (c0 - c2) / curvature)
-    return float(shifts[best])
+            return float(fine[best] + 0.5 * step * (c0 - c2) / curvature)
+    return float(fine[best])
 
 
 def _overshoot(t_plan, X_plan, t_meas, X_meas, end_time, delay, settings) -> tuple[float, str]:

@@ -9,7 +9,14 @@ Codes per pose are par4_ros.codes.Code values. Precedence, highest first:
 IK: INVALID_INPUT, OUT_OF_ROTATION_RANGE, UNREACHABLE, JOINT_LIMITS, SINGULAR.
 FK: INVALID_INPUT, UNREACHABLE, OUT_OF_ROTATION_RANGE, JOINT_LIMITS, SINGULAR.
 q (IK) and X (FK) are returned where computable (JOINT_LIMITS, SINGULAR, and the FK rotation range),
-NaN otherwise.
+NaN otherwise (also for an FK that stalls at a singular J_x, reported SINGULAR).
+
+SINGULAR means any of: the normalised internal-singularity margin max |D_ijk| (eq. 16, f_i x l_i
+normalised) below limits.internal_singularity_threshold (internal singularity); cond_2(J_x) above
+limits.jacobian_condition_max (over-mobility); min |J_q,ii| / (L l) below 1 / jacobian_condition_max
+(under-mobility: arm and forearm aligned; normalised so that all four chains at the border at once
+count too, which the ratio max/min of the diagonal would miss). cond_2(J_x) is bounded cheaply
+(Guggenheimer-Edelman-Johnson) and computed exactly by SVD only where the bound exceeds the limit.
 """
 from __future__ import annotations
 
@@ -232,12 +239,13 @@ class Par4Kinematics:
         r2 = we * we + bz * bz
         K = (wx * wx + wy * wy + bz * bz + (self.L ** 2 - self.l ** 2)) * (0.5 / self.L)
         disc = r2 - K * K
-        reach = (disc >= -_BORDER_EPS * r2).all(axis=0)
+        reach = ((disc >= -_BORDER_EPS * r2) & (r2 > 0)).all(axis=0)
         s = np.sqrt(np.maximum(disc, 0.0))
         inv_r2 = 1.0 / r2
         cos_q = (we * K - bz * s) * inv_r2
         sin_q = (-bz * K - we * s) * inv_r2
         q = np.arctan2(sin_q, cos_q)
+        reach &= np.isfinite(q).all(axis=0)  # overflow of huge finite inputs lands here as NaN
         L_cos = self.L * cos_q
         lx = wx - L_cos * self._ex_col
         ly = wy - L_cos * self._ey_col
@@ -330,14 +338,9 @@ class Par4Kinematics:
             if r == 0.0:
                 return nan4, UNREACHABLE, math.nan, math.nan
             ratio = (wx * wx + wy * wy + bz * bz + c_const) / (2.0 * L * r)
-            if ratio > 1.0:
-                if ratio > 1.0 + _BORDER_EPS:
-                    return nan4, UNREACHABLE, math.nan, math.nan
-                ratio = 1.0
-            elif ratio < -1.0:
-                if ratio < -1.0 - _BORDER_EPS:
-                    return nan4, UNREACHABLE, math.nan, math.nan
-                ratio = -1.0
+            if not -1.0 - _BORDER_EPS <= ratio <= 1.0 + _BORDER_EPS:  # also catches NaN from overflow
+                return nan4, UNREACHABLE, math.nan, math.nan
+            ratio = min(1.0, max(-1.0, ratio))
             qi = math.atan2(-bz, we) - math.acos(ratio)
             sin_q, cos_q = math.sin(qi), math.cos(qi)
             lx = wx - L * cos_q * ex
@@ -490,14 +493,12 @@ class Par4Kinematics:
         X = np.where(np.isfinite(guess), guess, self._nominal_guess(q))
         sin_q, cos_q = np.sin(q), np.cos(q)
         # Elbows relative to the attachment offsets: closure is |D or C - (A_i - attach_i)| = l.
-        ex_, ey_ = self._ex, self._ey
-        Ax = self._px + self.L * cos_q * ex_ - self._ax
-        Ay = self._py + self.L * cos_q * ey_ - self._ay
+        Ax = self._px + self.L * cos_q * self._ex - self._ax
+        Ay = self._py + self.L * cos_q * self._ey - self._ay
         Az = -self.L * sin_q - self._az
         iterations = np.zeros(n, dtype=np.int32)
         active = np.ones(n, dtype=bool)
-        hh, rho = self.h, self.rho
-        for it in range(max_iterations):
+        for _ in range(max_iterations):
             idx = np.flatnonzero(active)
             if idx.size == 0:
                 break
@@ -581,6 +582,8 @@ class Par4Kinematics:
         code[np.abs(theta) > self.max_theta + _BORDER_EPS] = OUT_OF_ROTATION_RANGE
         solved = converged & mode_ok & np.isfinite(X).all(axis=1)
         code[~solved] = UNREACHABLE
+        # Newton stalled next to a solution where J_x is singular: that is over-mobility, not a miss.
+        code[~solved & (residual < 1e-6) & ~(condition <= self.condition_max)] = SINGULAR
         code[~finite] = INVALID_INPUT
         X = np.where((solved & finite)[:, None], X, np.nan)
         return X, code, residual, condition, margin, iterations

@@ -150,3 +150,25 @@ def _validate(model: Par4Model) -> None:
                               else "limits.jacobian_condition_max: must be positive")
     if not 0 <= lim.internal_singularity_threshold < 1:
         raise ConfigError("limits.internal_singularity_threshold: must be in [0, 1)")
+    _check_closure(g, lim)
+
+
+def _check_closure(g: Geometry, lim: JointLimits) -> None:
+    """The square plate centred below the base must be reachable by all four chains at one common
+    height with the joints in range, or the geometry cannot work (e.g. a forearm too short)."""
+    alpha = math.pi / 4 + np.arange(N_CHAINS) * math.pi / 2
+    e = np.stack([np.cos(alpha), np.sin(alpha)], axis=1)
+    a, h = g.plate_half_width, g.plate_rod_length
+    # B_i relative to the plate centre at theta = 0 (B_0, B_1 on half 2, B_2, B_3 on half 1).
+    plate = np.array([[a, h / 2], [-a, h / 2], [-a, -h / 2], [a, -h / 2]])
+    q = np.linspace(lim.position_min, lim.position_max, 721)
+    elbow_xy = (g.base_radius + g.arm_length * np.cos(q))[:, None, None] * e[None]  # (q, chain, 2)
+    gap2 = ((plate[None] - elbow_xy) ** 2).sum(axis=2)
+    with np.errstate(invalid="ignore"):
+        z = -g.arm_length * np.sin(q)[:, None] - np.sqrt(g.forearm_length ** 2 - gap2)
+    lowest = np.where(np.isnan(z), np.inf, z).min(axis=0)   # per chain: the reachable heights
+    highest = np.where(np.isnan(z), -np.inf, z).max(axis=0)
+    if not np.isfinite(lowest).all() or lowest.max() > highest.min():
+        raise ConfigError("geometry.forearm_length: the chains cannot close: no height puts the square plate "
+                          "below the base centre within the joint limits (check base_radius, arm_length, "
+                          "forearm_length, plate_half_width, plate_rod_length and limits.joint_position_*)")

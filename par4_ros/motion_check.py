@@ -20,7 +20,7 @@ from typing import Callable
 import numpy as np
 
 from .codes import Code
-from .trajectory import CartesianTrajectory, PlanningError, Samples, ToolLimits, peaks
+from .trajectory import CartesianTrajectory, Samples, ToolLimits, peaks
 
 # Uniform time scaling is exact at the checked samples; the slowed plan's samples fall elsewhere on
 # the path, so aim a little below the limits and check again.
@@ -160,7 +160,8 @@ class MotionChecker:
              allow_scaling: bool = True) -> JointPlan:
         """Plan with `planner(limits)`, check, and slow down (if allowed) until feasible.
 
-        PlanningError from the planner becomes an infeasible JointPlan-free error (re-raised)."""
+        A PlanningError of the planner (bad input, ruckig failure) propagates to the caller; a plan that
+        the checks refuse comes back with its code and message (feasible False)."""
         limits = limits.validate()
         factor = 1.0
         adjustments: list[str] = []
@@ -195,10 +196,3 @@ def _describe(code: Code) -> str:
         Code.SINGULAR: "singular or near-singular pose",
     }.get(code, code.name)
 
-
-def plan_or_raise(checker: MotionChecker, planner, limits: ToolLimits, allow_scaling: bool = True) -> JointPlan:
-    """Like MotionChecker.plan, but an infeasible plan raises PlanningError (for callers that send)."""
-    plan = checker.plan(planner, limits, allow_scaling)
-    if not plan.feasible:
-        raise PlanningError(plan.code, plan.message)
-    return plan

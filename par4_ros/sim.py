@@ -46,7 +46,7 @@ def start_stack(out: pathlib.Path, namespace: str) -> list[ManagedProcess]:
     params = [str(config_path(name)) for name in CONFIG_FILES if config_path(name).exists()]
     overrides = {
         "can_bridge": {"simulate": True},
-        "cycle_recorder": {"output_dir": str(out / "bag")},
+        "cycle_recorder": {"output": str(out / "bag")},
     }
     processes = []
     for name in NODES:

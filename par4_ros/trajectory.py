@@ -38,6 +38,7 @@ from .codes import Code
 SNAP = 1e-12          # state values this small are zero (ruckig misbehaves on denormal-ish inputs)
 LIMIT_SLACK = 1e-9    # relative: a state this far past a limit is clamped onto it before ruckig sees it
 END_TOLERANCE = 1e-9  # m or rad: how far a ruckig end state may miss its target before we refuse it
+TINY_MOVE = 1e-10     # m or rad: displacements below this are not made (the end points stay exact to 1e-9)
 
 
 class PlanningError(Exception):
@@ -199,21 +200,6 @@ class JerkSpline:
         if abs(self.end_state()[0] - position) <= 1e-9:  # reached exactly at the end (clearance = lift)
             return self.duration
         raise PlanningError(Code.PLANNING_FAILED, f"the profile never reaches {position}")
-
-    def peak(self) -> tuple[float, float, float]:
-        """Exact peak |v|, |a|, |j| (velocity extrema of a piece are at its ends or where a = 0)."""
-        ends = np.concatenate([self.starts, [self.duration]])
-        _, v, a, _ = self.evaluate(ends)
-        vmax = float(np.max(np.abs(v)))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_zero = np.where(self.j != 0, -self.a / self.j, -1.0)
-        lengths = np.diff(ends)
-        inside = (t_zero > 0) & (t_zero < lengths)
-        if np.any(inside):
-            tz = t_zero[inside]
-            vz = self.v[inside] + self.a[inside] * tz + self.j[inside] * tz**2 / 2
-            vmax = max(vmax, float(np.max(np.abs(vz))))
-        return vmax, float(np.max(np.abs(a))), float(np.max(np.abs(self.j)))
 
 
 def chain(*splines: JerkSpline) -> JerkSpline:
@@ -637,13 +623,13 @@ def plan_arch(start, end, lift_height: float, clearance_height: float, limits: T
     delta = end[:2] - start[:2]
     distance = float(np.hypot(*delta))
     u_h = np.zeros(3)
-    if distance > 1e-12:
+    if distance > TINY_MOVE:
         u_h[:2] = delta / distance
     else:
         distance = 0.0
     horizontal_scale = 1.0 / max(abs(u_h[0]), abs(u_h[1])) if (limits.per_axis and distance > 0) else 1.0
     yaw_change = float(end[3] - start[3])
-    if abs(yaw_change) < SNAP:
+    if abs(yaw_change) < TINY_MOVE:
         yaw_change = 0.0
     rise, fall, top = float(z_clear - start[2]), float(z_clear - end[2]), float(z_top - z_clear)
     s_rel, z_rel, phi_rel, info = _arch_relative(rise, fall, top, distance, yaw_change,
@@ -740,10 +726,14 @@ def plan_line(start, end, limits: ToolLimits) -> Segment:
     limits.validate()
     delta = end[:3] - start[:3]
     distance = float(np.linalg.norm(delta))
-    u = delta / distance if distance > 1e-12 else np.zeros(3)
-    scale = 1.0 / float(np.max(np.abs(u))) if (limits.per_axis and distance > 1e-12) else 1.0
+    if distance <= TINY_MOVE:
+        distance = 0.0
+    u = delta / distance if distance > 0 else np.zeros(3)
+    scale = 1.0 / float(np.max(np.abs(u))) if (limits.per_axis and distance > 0) else 1.0
     yaw_change = float(end[3] - start[3])
-    if distance <= 1e-12 and abs(yaw_change) < SNAP:
+    if abs(yaw_change) < TINY_MOVE:
+        yaw_change = 0.0
+    if distance == 0 and yaw_change == 0:
         return Segment("hold", start[:3].copy(), np.zeros(3), np.zeros(3), JerkSpline.hold(0.0, 0.0),
                        JerkSpline.hold(0.0, 0.0), JerkSpline.hold(start[3], 0.0),
                        {"start": start.copy(), "end": end.copy()})

@@ -7,7 +7,6 @@ delayed by `delay`, optionally with a known bump past the far end point in +x.
 """
 from __future__ import annotations
 
-import math
 import pathlib
 from dataclasses import dataclass
 
@@ -70,6 +69,7 @@ def _time(store, seconds: float):
 
 
 def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0.004, namespace="/par4",
+              extra_namespaces=(),
               storage="mcap", t_start=1000.0, gap=0.0, path_shape: SyntheticPath | None = None,
               topics=("cycle_events", "joint_trajectory", "joint_states")):
     """Write the bag; returns a dict of the ground truth the tests compare with."""
@@ -85,14 +85,17 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
         conns = {}
         types = {"cycle_events": "par4_msgs/msg/CycleEvent",
                  "joint_trajectory": "trajectory_msgs/msg/JointTrajectory",
+                 "reference_pose": "geometry_msgs/msg/PoseStamped",
                  "joint_states": "sensor_msgs/msg/JointState"}
-        for rel in topics:
-            conns[rel] = writer.add_connection(f"{namespace}/{rel}", types[rel], typestore=store)
-        messages = []  # (log_time_ns, rel, msg)
+        for ns in (namespace, *extra_namespaces):
+            for rel in topics:
+                conns[(ns, rel)] = writer.add_connection(f"{ns}/{rel}", types[rel], typestore=store)
+        messages = []  # (log_time_ns, connection key, msg)
 
         def add(rel, seconds, msg):
-            if rel in conns:
-                messages.append((int(round(seconds * 1e9)), rel, msg))
+            for ns in (namespace, *extra_namespaces):
+                if (ns, rel) in conns:
+                    messages.append((int(round(seconds * 1e9)), (ns, rel), msg))
 
         ErrorCode = T["par4_msgs/msg/ErrorCode"]
         Event = T["par4_msgs/msg/CycleEvent"]
@@ -112,6 +115,12 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
                             effort=np.zeros(0), time_from_start=Duration(sec=int(tfs[i]),
                                                                          nanosec=int(round((tfs[i] % 1) * 1e9))))
                       for i in range(len(tfs))]
+            for i in range(len(tfs)):
+                pose = T["geometry_msgs/msg/Pose"](
+                    position=T["geometry_msgs/msg/Point"](x=X[i, 0], y=X[i, 1], z=X[i, 2]),
+                    orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))
+                add("reference_pose", start + tfs[i], T["geometry_msgs/msg/PoseStamped"](
+                    header=Header(stamp=_time(store, start + tfs[i]), frame_id="par4_base"), pose=pose))
             add("joint_trajectory", start - 0.05, T["trajectory_msgs/msg/JointTrajectory"](
                 header=Header(stamp=_time(store, start), frame_id="par4_base"), joint_names=joint_names,
                 points=points))
@@ -125,8 +134,8 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
                                              position=q_meas[i].copy(), velocity=np.zeros(4),
                                              effort=np.zeros(0)))
         messages.sort(key=lambda item: item[0])
-        for log_time, rel, msg in messages:
-            writer.write(conns[rel], log_time, store.serialize_cdr(msg, msg.__msgtype__))
+        for log_time, key, msg in messages:
+            writer.write(conns[key], log_time, store.serialize_cdr(msg, msg.__msgtype__))
     return {"starts": starts, "shape": shape, "delay": delay, "bump": bump, "t_meas": t_meas,
             "X_meas": X_meas, "q_meas": q_meas}
 

@@ -13,7 +13,7 @@ from par4_ros.dynamics import Par4Dynamics
 from par4_ros.kinematics import Par4Kinematics
 from par4_ros.model import Par4Model
 
-from synthetic_run import SyntheticPath, measured_pose, plan_pose, write_run
+from synthetic_run import measured_pose, plan_pose, write_run
 
 DELAY = 0.004
 BUMP = 0.002
@@ -100,6 +100,15 @@ def test_no_overshoot_without_one(tmp_path, kinematics):
     assert cycle.overshoot < 1e-6
 
 
+@pytest.mark.parametrize("delay", [0.0, 0.064])
+def test_tracking_delay_across_its_range(tmp_path, kinematics, delay):
+    write_run(tmp_path / "late", kinematics, cycles=2, delay=delay)
+    result = analyze_bag(tmp_path / "late")
+    for cycle in result.cycles:
+        assert cycle.tracking_delay == pytest.approx(delay, abs=2e-4)
+        assert cycle.cycle_time <= cycle.planned_cycle_time + delay + 1e-6
+
+
 def test_peak_torques_match_the_model_along_the_analytic_path(run):
     _, truth, result = run
     dynamics = Par4Dynamics.load()
@@ -136,6 +145,32 @@ def test_missing_topics_are_named(tmp_path, kinematics):
     write_run(tmp_path / "no_events", kinematics, cycles=1, topics=("joint_trajectory", "joint_states"))
     with pytest.raises(AnalysisError, match="cycle_events"):
         analyze_bag(tmp_path / "no_events")
+
+
+def test_reference_pose_stands_in_for_a_missing_trajectory(tmp_path, run, kinematics):
+    _, truth, from_joints = run
+    write_run(tmp_path / "poses", kinematics, cycles=3, delay=DELAY, bump=BUMP,
+              topics=("cycle_events", "reference_pose", "joint_states"))
+    result = analyze_bag(tmp_path / "poses")
+    assert result.plan.source == "reference_pose"
+    for ours, theirs in zip(result.cycles, from_joints.cycles, strict=True):
+        # Derivatives now come from differencing 2 ms poses: close to, not equal to, the exact ones.
+        assert ours.peak_speed == pytest.approx(theirs.peak_speed, rel=5e-3)
+        assert ours.peak_acceleration == pytest.approx(theirs.peak_acceleration, rel=2e-2)
+        assert ours.tracking_delay == pytest.approx(DELAY, abs=2e-4)
+        assert ours.max_tool_tracking_error == pytest.approx(theirs.max_tool_tracking_error, rel=1e-2)
+        assert ours.overshoot == pytest.approx(BUMP, abs=1e-5)
+        assert ours.peak_torques == pytest.approx(theirs.peak_torques, rel=3e-2)
+
+
+def test_several_robots_in_one_bag_need_a_namespace(tmp_path, kinematics):
+    write_run(tmp_path / "two", kinematics, cycles=2, namespace="/left", extra_namespaces=("/right",))
+    with pytest.raises(AnalysisError, match="--namespace"):
+        analyze_bag(tmp_path / "two")
+    result = analyze_bag(tmp_path / "two", namespace="right")
+    assert result.namespace == "/right" and len(result.cycles) == 2
+    with pytest.raises(AnalysisError, match="missing topics"):
+        analyze_bag(tmp_path / "two", namespace="/nobody")
 
 
 def test_bad_settings_are_rejected():

@@ -1,6 +1,5 @@
 """par4_ros.bag: MCAP bags as Jazzy writes them, checked with independent readers (rosbags, mcap)."""
 import json
-import pathlib
 import threading
 
 import numpy as np
@@ -10,8 +9,8 @@ import yaml
 from par4_ros.bag import BagError, BagReader, BagWriter, QueuedBagWriter, qos_profile, type_info
 from par4_ros.bag.msgdefs import computed_hash, interface_file
 from par4_ros.nodes.cycle_recorder_node import recorder_defaults
+from rclpy.serialization import serialize_message
 
-rclpy_serialization = pytest.importorskip("rclpy.serialization")
 
 
 def _joint_state(i):
@@ -39,7 +38,7 @@ def _cycle_event(i):
 
 
 def _write_sample_bag(path, n_states=50, n_events=5, compression="zstd"):
-    serialize = rclpy_serialization.serialize_message
+    serialize = serialize_message
     with BagWriter(path, compression=compression, chunk_size=4096) as writer:
         states = writer.add_topic("/par4/joint_states", "sensor_msgs/msg/JointState", [qos_profile(depth=7)])
         events = writer.add_topic("/par4/cycle_events", "par4_msgs/msg/CycleEvent", [qos_profile()])
@@ -168,7 +167,7 @@ def test_writer_rejects_bad_input(tmp_path):
 
 
 def test_queued_writer_keeps_every_message_from_several_threads(tmp_path):
-    serialize = rclpy_serialization.serialize_message
+    serialize = serialize_message
     data = serialize(_joint_state(3))
     queued = QueuedBagWriter(BagWriter(tmp_path / "q", compression="none"), flush_interval=0.05)
     channels = [queued.add_topic(f"/t{k}", "sensor_msgs/msg/JointState") for k in range(3)]

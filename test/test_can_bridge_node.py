@@ -76,7 +76,11 @@ def bridge_node(executor):
     executor.add_node(node)
     client = Client(executor, namespace)
     yield node, client, channel
+    for each in (client.node, node):  # stop callbacks before closing the bus and destroying
+        executor.remove_node(each)
     node.close()
+    client.node.destroy_node()
+    node.destroy_node()
 
 
 def diagnostics_for(client, channel):

@@ -11,10 +11,10 @@ from par4_ros.drives import cia402
 from par4_ros.drives.cia402 import State
 from par4_ros.drives.master import BootError
 from par4_ros.drives.playback import JointTrajectory
-from par4_ros.drives.sim_drive import FastVirtualBus, send_garbage
+from par4_ros.drives.sim_drive import FastVirtualBus
 
 LIMITS = MODEL.limits
-STALL = 0.03  # s: a longer gap of the SYNC loop makes a tracking measurement meaningless
+STALL = 0.006  # s: a longer gap of the SYNC loop makes a tracking measurement meaningless
 
 
 def sim_position(drive):
@@ -71,7 +71,7 @@ def test_misconfigured_rated_torque_fails_boot_with_the_drive_named():
 
 
 # -- playback -----------------------------------------------------------------------------------
-def without_stalls(measure, attempts=6):
+def without_stalls(measure, attempts=8):
     """Run measure(master, sims) -> result until a run sees no stall of this process (a stall of the
     interpreter, frequent on a loaded 2-core machine, is what the benchmark measures, not the control)."""
     for _ in range(attempts):
@@ -96,9 +96,12 @@ def test_drives_follow_a_trajectory_and_hold_at_its_end():
             while time.monotonic() < start + 0.5:
                 now = time.monotonic()
                 actual = np.array([sim_position(d) for d in sims.drives.values()])
-                errors.append(np.max(np.abs(actual - reference.evaluate(now - start)[0])))
+                playing = master.player.expected_at(now)  # its start moves if periods were missed
+                begin = playing.start_time if playing is not None else start
+                errors.append(np.max(np.abs(actual - reference.evaluate(now - begin)[0])))
                 time.sleep(0.003)
-            assert wait_until(lambda: np.allclose([d.q for d in sims.drives.values()], p[-1], atol=1e-3), 1.0)
+            assert wait_until(lambda: np.allclose([sim_position(d) for d in sims.drives.values()], p[-1], atol=1e-3),
+                              2.0), master.faults
             # Held at the end: the targets on the bus stay at the last point.
             assert wait_until(lambda: np.allclose(master.commanded, p[-1], atol=1e-9), 0.5)
             assert not master.faults and enabled_states(master)
@@ -156,10 +159,11 @@ def test_feedforward_reduces_following_error():
 
 def test_torque_limit_causes_lag_then_overshoot():
     # The paper's Fig. 9: when the motors saturate the arm falls behind, then overshoots the goal.
-    _, _, overshoot_free = tracking_error("actuator")
-    _, lag, overshoot_saturated = tracking_error("actuator", torque_limit=15.0)
-    assert lag > 0.01
-    assert overshoot_saturated > 0.005 and overshoot_saturated > 5 * max(overshoot_free, 1e-4), \
+    # 0.4 rad in 80 ms needs about 30 N.m at the peak; with 20 N.m the drive saturates.
+    _, _, overshoot_free = tracking_error("actuator", delta=0.4, duration=0.08)
+    _, lag, overshoot_saturated = tracking_error("actuator", torque_limit=20.0, delta=0.4, duration=0.08)
+    assert lag > 0.02
+    assert overshoot_saturated > 0.02 and overshoot_saturated > 10 * max(overshoot_free, 1e-4), \
         (overshoot_saturated, overshoot_free)
 
 
@@ -227,7 +231,12 @@ def test_limit_clips_any_setpoint():
 
 # -- safety -------------------------------------------------------------------------------------
 def quick_stop_tick(recorder, after_tick, drives=(0, 1, 2, 3)):
-    return recorder.first_tick(lambda counts, words: all(words[k] == cia402.CW_QUICK_STOP for k in drives), after_tick)
+    """The first tick after after_tick whose RPDOs quick-stop these drives (waits for it a little)."""
+    def find():
+        return recorder.first_tick(lambda counts, words: all(words[k] == cia402.CW_QUICK_STOP for k in drives),
+                                   after_tick)
+    wait_until(lambda: find() is not None, 1.0)
+    return find()
 
 
 def latch(master, text):
@@ -256,7 +265,9 @@ def test_stale_tpdos_quick_stop_and_recovery():
         assert "drive 2 (joint_1)" in cause
         n = master.config.tpdo_stale_periods
         grace = n if len(master.stats.stalls) > stalls else 0  # after a stall of this process
-        assert tick - frozen_at <= n + 3 + grace
+        # Silence is judged once the receive queue is drained, or after a heartbeat timeout at most.
+        deferral = round(master.config.heartbeat_timeout / master.config.sync_period)
+        assert tick - frozen_at <= n + 3 + grace + deferral
         assert quick_stop_tick(recorder, frozen_at) - tick <= 2
         assert wait_until(lambda: all(d.state == State.SWITCH_ON_DISABLED for d in sims.drives.values() if d.node_id != 2))
         ok, message = master.reset_fault()
@@ -367,3 +378,24 @@ def test_ten_thousand_random_frames_are_counted_and_ignored():
             master.reset_fault()
         ok, message = master.enable()
         assert ok, message
+
+
+def test_full_feedforward_puts_the_dynamic_model_torque_in_the_rpdos():
+    with bridge(enable=True, feedforward="full") as (master, sims):
+        monitor = BusMonitor(master.config.channel, master.config.node_ids)
+        q0 = master.commanded.copy()
+        t, p, v, a = quintic_move(q0, [0.3, 0.2, 0.25, 0.1], 0.2)
+        start = time.monotonic() + 0.01
+        code, message = master.submit_trajectory(t, p, v, a, start_time=start)
+        assert code == Code.SUCCESS, message
+        trajectory = master.player.expected_at(time.monotonic() + 0.05)
+        assert trajectory.torques is not None and trajectory.torques.shape == p.shape
+        assert wait_until(lambda: time.monotonic() > start + 0.3 + master.stats.playback_delay, 2.0)
+        offsets = np.zeros((0, 4))
+        rpdos = monitor.rpdos()
+        monitor.close()
+        for joint in range(4):
+            offsets = np.array([[o] * 4 for k, _, _, o in rpdos if k == joint])
+            on_bus = np.max(np.abs(master.scaling.permille_to_torque(offsets)[:, joint]))
+            planned = np.max(np.abs(trajectory.torques[:, joint]))
+            assert planned > 1.0 and abs(on_bus - planned) < 0.1 * planned, (joint, on_bus, planned)

@@ -249,3 +249,36 @@ def test_shipped_config_is_valid():
 def test_bad_config_rejected(key, value):
     with pytest.raises(ConfigError, match=key):
         BridgeConfig.from_parameters(dict(PARAMS, **{key: value}))
+
+
+# -- full feed-forward ----------------------------------------------------------------------------
+def test_full_feedforward_matches_the_dynamics_core_along_a_tool_path():
+    from par4_ros.drives.factory import DynamicsTorqueModel
+    from par4_ros.drives.master import ActuatorTorqueModel
+    from par4_ros.dynamics import Par4Dynamics
+    from par4_ros.kinematics import Par4Kinematics
+    from par4_ros.model import Par4Model
+
+    model = Par4Model.load()
+    kinematics, dynamics = Par4Kinematics(model), Par4Dynamics.load()
+    # A tool path (independent of the model under test): a horizontal S-curve with yaw, at z = -0.875.
+    t = np.linspace(0.0, 0.3, 151)
+    s = t / 0.3
+    shape = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+    dshape = (30 * s ** 2 - 60 * s ** 3 + 30 * s ** 4) / 0.3
+    ddshape = (60 * s - 180 * s ** 2 + 120 * s ** 3) / 0.09
+    delta = np.array([0.15, -0.05, 0.02, 0.8])
+    X = np.array([-0.075, 0.02, -0.875, -0.4]) + shape[:, None] * delta
+    Xd, Xdd = dshape[:, None] * delta, ddshape[:, None] * delta
+    ik = kinematics.inverse(X)
+    assert np.all(ik.ok)
+    q = ik.q
+    qd = kinematics.joint_velocities(X, q, Xd)
+    qdd = kinematics.joint_accelerations(X, q, Xd, Xdd)
+    expected = dynamics.torques(X, Xd, Xdd).total
+    fallback = ActuatorTorqueModel(np.full(4, 1e3))  # absurd on purpose: must not be used here
+    got = DynamicsTorqueModel(model, None, fallback)(t, q, qd, qdd)
+    assert np.allclose(got, expected, atol=1e-6 * np.max(np.abs(expected)) + 1e-9)
+    # Its inertial part differs from the decoupled actuator model: the plate couples the chains.
+    decoupled = ActuatorTorqueModel(dynamics.actuator_inertia, dynamics.gravity_moment * dynamics.params.gravity)(q, qd, qdd)
+    assert np.max(np.abs(got - decoupled)) > 0.1 * np.max(np.abs(got))

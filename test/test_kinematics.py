@@ -102,6 +102,8 @@ def test_ik_codes_for_bad_poses(kin):
         [0.0, 0.0, -3.0, 0.0],            # too far down
         [0.0, 0.0, 1.5, 0.0],             # above the base, beyond any reach
         [0.0, 0.0, -1.18, 0.0],           # reachable only with the arms lowered past the limit
+        [1e300, 0.0, -0.9, 0.0],          # finite but overflowing
+        [0.0, 0.0, -1e200, 1e-300],
     ])
     ik = kin.inverse(X)
     assert list(ik.code[:6]) == [Code.SUCCESS, Code.INVALID_INPUT, Code.INVALID_INPUT,
@@ -111,6 +113,7 @@ def test_ik_codes_for_bad_poses(kin):
     assert ik.code[6] == Code.JOINT_LIMITS
     assert np.isfinite(ik.q[6]).all()
     assert (ik.q[6] < kin.q_min).any() or (ik.q[6] > kin.q_max).any()
+    assert list(ik.code[7:]) == [Code.UNREACHABLE, Code.UNREACHABLE] and np.isnan(ik.q[7:]).all()
     # The same answers through the single-pose path.
     for row, code in zip(X, ik.code):
         assert int(kin.inverse(row).code) == code
@@ -164,7 +167,7 @@ def test_ik_inverts_fk_for_random_joint_sets(kin):
     ik = kin.inverse(fk.X[solved])
     assert np.abs(ik.q - q[solved]).max() < 1e-9
     # Where FK failed, it said so, with NaN.
-    assert np.all(np.isin(fk.code[~solved], [Code.UNREACHABLE]))
+    assert np.all(np.isin(fk.code[~solved], [Code.UNREACHABLE, Code.SINGULAR]))
     assert np.isnan(fk.X[~solved]).all()
 
 
@@ -376,6 +379,14 @@ def test_pose_with_vertical_forearms_is_flagged_singular():
     assert int(ik.code) == Code.SINGULAR
     # A little higher the legs lean and the pose is usable again.
     assert int(kin.inverse([0.0, 0.0, z + 0.15, 0.0]).code) == Code.SUCCESS
+    # FK says the same: singular at the pose (J_x loses rank too: l_i is normal to dB_i/dphi), still
+    # solved but flagged next to it, and fine further away.
+    # Exactly at it the Newton step is undefined: never SUCCESS (SINGULAR if it stalls close by).
+    assert int(kin.forward(ik.q).code) in (Code.SINGULAR, Code.UNREACHABLE)
+    near = kin.forward(kin.inverse([0.0, 0.0, z + 1e-3, 0.0]).q)
+    assert int(near.code) == Code.SINGULAR and float(near.condition) > kin.condition_max
+    np.testing.assert_allclose(near.X, [0.0, 0.0, z + 1e-3, 0.0], atol=1e-9)
+    assert int(kin.forward(kin.inverse([0.0, 0.0, z + 0.15, 0.0]).q).code) == Code.SUCCESS
 
 
 def test_workspace_border_is_flagged_under_mobility(kin):
@@ -440,6 +451,14 @@ def test_bad_geometry_names_the_key(key, value):
         Par4Model.from_parameters(params)
 
 
+def test_geometry_that_cannot_close_is_rejected():
+    """A forearm too short to reach the plate from any arm angle within the limits."""
+    with pytest.raises(ConfigError, match="geometry.forearm_length.*cannot close"):
+        Par4Model.from_parameters({"geometry": {"forearm_length": 0.2}})
+    # The same lengths with the arm allowed to hang lower close again: the check is about the limits too.
+    Par4Model.from_parameters({"geometry": {"forearm_length": 0.2}, "limits": {"joint_position_max": 2.0}})
+
+
 def test_unknown_geometry_key_is_rejected():
     with pytest.raises(ConfigError, match="geometry.arm_lenght"):
         Par4Model.from_parameters({"geometry": {"arm_lenght": 0.3}})
@@ -472,7 +491,7 @@ def test_property_ik_of_fk_is_identity(q):
     if np.isfinite(fk.X).all():
         assert np.abs(kin.inverse(fk.X).q - np.array(q)).max() < 1e-9
     else:
-        assert int(fk.code) == Code.UNREACHABLE
+        assert int(fk.code) in (Code.UNREACHABLE, Code.SINGULAR)
 
 
 @settings(max_examples=100, deadline=None)

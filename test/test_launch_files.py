@@ -20,7 +20,8 @@ def test_launch_file_names_installed_executables_and_configs(path):
     functions = [node.name for node in tree.body if isinstance(node, ast.FunctionDef)]
     assert "generate_launch_description" in functions
     strings = _strings(tree)
-    executables = {name for name in strings if (SHARE.parent.parent / "lib" / "par4_ros" / name).is_file()}
+    executables = {name for name in strings if "/" not in name and len(name) < 64
+                   and (SHARE.parent.parent / "lib" / "par4_ros" / name).is_file()}
     assert {"kinematics", "trajectory", "can_bridge", "cycle_recorder"} <= executables
     configs = {name for name in strings if name.endswith(".yaml")}
     assert configs and all((SHARE / "config" / name).is_file() for name in configs), configs

@@ -47,7 +47,7 @@ def arch_checks(segment, start, end, clearance):
     z_clear = max(start[2], end[2]) + clearance
     horizontal_speed = np.hypot(Xd[:, 0], Xd[:, 1])
     moving = horizontal_speed > 1e-12
-    assert moving.any() == (np.hypot(*(end[:2] - start[:2])) > 1e-12)
+    assert moving.any() == (np.hypot(*(end[:2] - start[:2])) > 1e-10)  # smaller moves are not made
     assert np.all(X[moving, 2] >= z_clear - 1e-9), "below the clearance while moving horizontally"
     # below the clearance the tool is exactly above/below an end point: vertical departure and arrival
     low = X[:, 2] < z_clear - 1e-9

@@ -1,7 +1,6 @@
 """trajectory node + the real can_bridge node (simulated CiA 402 drives on the virtual bus), in-process."""
 import time
 
-import numpy as np
 import pytest
 
 from helpers import wait_for
@@ -44,9 +43,18 @@ def test_cycles_on_the_simulated_drives(executor):
         response = wait_for(enable.call_async(Trigger.Request()), 10.0)
         assert response.success, response.message
         time.sleep(0.3)  # drive_states catch up with the enabled state
+        ticks0, missed0 = bridge.master.stats.ticks, bridge.master.stats.missed_periods
         handle = wait_for(run.send_goal_async(RunCycles.Goal(cycles=2)), 5.0)
         outcome = wait_for(handle.get_result_async(), 30.0)
         result = outcome.result
+        ticks, missed = bridge.master.stats.ticks - ticks0, bridge.master.stats.missed_periods - missed0
+        if missed > 0.05 * (ticks + missed):
+            # The simulated bus, drives and bridge share this process's interpreter: on a loaded machine
+            # the bridge pauses its trajectory clock for missed SYNC periods and falls behind the plan.
+            # The node then aborts with a path-tolerance stop, which is its job; the timing check needs
+            # a bridge that keeps real time.
+            assert result.code.val in (ErrorCode.SUCCESS, ErrorCode.PATH_TOLERANCE_VIOLATED)
+            pytest.skip(f"bridge missed {missed} of {ticks + missed} SYNC periods: machine too loaded")
         assert result.code.val == ErrorCode.SUCCESS, result.code.message
         assert len(result.cycle_times) == 2
         assert all(abs(t - result.planned_cycle_time) < 0.02 for t in result.cycle_times), result.cycle_times

@@ -248,7 +248,8 @@ class QueuedBagWriter:
     """A BagWriter on a writer thread of its own: submit() only appends to a bounded queue.
 
     Messages beyond max_queue (the disk or the GIL fell behind for too long) are counted in
-    `dropped` instead of blocking the caller. close() drains the queue, then closes the bag.
+    `dropped` instead of blocking the caller; those offered after close() began, in `late`.
+    close() drains the queue, then closes the bag.
     """
 
     def __init__(self, writer: BagWriter, max_queue: int = 100_000, flush_interval: float = 1.0) -> None:
@@ -259,7 +260,8 @@ class QueuedBagWriter:
         self.writer = writer
         self.max_queue = int(max_queue)
         self.flush_interval = float(flush_interval)
-        self.dropped = 0
+        self.dropped = 0      # refused while recording: queue full or writer failed
+        self.late = 0         # refused because close() had begun
         self.submitted = 0
         self.error: BaseException | None = None
         self._queue: collections.deque = collections.deque()
@@ -277,7 +279,10 @@ class QueuedBagWriter:
 
     def submit(self, channel_id: int, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> bool:
         """Queue one message; False if it was dropped (queue full, writer failed or closing)."""
-        if self._stopping or self.error is not None or len(self._queue) >= self.max_queue:
+        if self._stopping:
+            self.late += 1   # arrived while the bag is being closed: not a loss of the recording
+            return False
+        if self.error is not None or len(self._queue) >= self.max_queue:
             self.dropped += 1
             return False
         self._queue.append((channel_id, log_time_ns, data, publish_time_ns))

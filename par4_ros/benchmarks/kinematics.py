@@ -9,6 +9,7 @@ from __future__ import annotations
 import array
 import math
 import os
+import pathlib
 import statistics
 import sys
 import tempfile
@@ -18,7 +19,8 @@ import numpy as np
 
 from . import Figure
 
-MACHINE = f"{os.cpu_count()} CPUs, shared with whatever else runs"
+def _machine() -> str:
+    return f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the start"
 
 
 def _workspace_poses(n: int, seed: int = 0) -> np.ndarray:
@@ -39,7 +41,8 @@ def _best_rate(function, n: int, repeats: int) -> float:
 
 
 def _per_call_us(function, arguments, rounds: int = 5) -> float:
-    """Median over rounds of the mean time per call across `arguments` (varied inputs, no caching)."""
+    """Best over rounds of the mean time per call across `arguments` (varied inputs, no caching); the
+    best round is the one least disturbed by other processes on this shared machine."""
     for a in arguments[:50]:
         function(a)
     means = []
@@ -48,13 +51,14 @@ def _per_call_us(function, arguments, rounds: int = 5) -> float:
         for a in arguments:
             function(a)
         means.append((time.perf_counter() - start) / len(arguments))
-    return statistics.median(means) * 1e6
+    return min(means) * 1e6
 
 
 def core_figures() -> list[Figure]:
     from ..kinematics import Par4Kinematics
     from ..model import Par4Model
 
+    machine = _machine()
     kin = Par4Kinematics(Par4Model.load())
     X = _workspace_poses(1_000_000)
     ik = kin.inverse(X)
@@ -62,7 +66,7 @@ def core_figures() -> list[Figure]:
     q = ik.q[solved]
     figures = [
         Figure("ik_batch_poses_per_s", _best_rate(lambda: kin.inverse(X), len(X), 3), "poses/s",
-               f"1e6 poses incl. codes, margin and J_x conditioning; {MACHINE}"),
+               f"1e6 poses incl. codes, margin and J_x conditioning, best of 3; {machine}"),
     ]
     singles_X = list(X[solved][:4000])
     figures.append(Figure("ik_single_us", _per_call_us(kin.inverse, singles_X), "us",
@@ -75,7 +79,7 @@ def core_figures() -> list[Figure]:
                           "incl. the working-mode check"))
     q_batch = q[:100_000]
     figures.append(Figure("fk_batch_poses_per_s", _best_rate(lambda: kin.forward(q_batch), len(q_batch), 3),
-                          "poses/s", "1e5 joint sets, cold start, incl. the working-mode check"))
+                          "poses/s", "1e5 joint sets, cold start, incl. the working-mode check, best of 3"))
     return figures
 
 
@@ -90,11 +94,12 @@ def service_figures(calls: int = 2000) -> list[Figure]:
 
     from ..processes import ManagedProcess, ros_args
 
+    machine = _machine()
     namespace = f"/bench_kinematics_{os.getpid()}"
     log = os.path.join(tempfile.gettempdir(), f"bench_kinematics_{os.getpid()}.log")
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     node_process = ManagedProcess("kinematics", [sys.executable, "-m", "par4_ros.nodes.kinematics_node"]
-                                  + ros_args(namespace), log_path=__import__("pathlib").Path(log))
+                                  + ros_args(namespace), log_path=pathlib.Path(log))
     node_process.start(env=env)
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -150,8 +155,9 @@ def service_figures(calls: int = 2000) -> list[Figure]:
     finally:
         rclpy.try_shutdown(context=context)
         node_process.stop()
-    note = (f"one pose per SolveIK call, {calls} calls, client in the benchmark process, node in another "
-            "(Fast DDS, localhost), client spin_once loop; node: run_node's MultiThreadedExecutor")
+    os.unlink(log)  # kept only when something failed, for the traceback's hint
+    note = (f"one pose per SolveIK call, {calls} calls, {machine}, client in the benchmark process, node in another "
+            "(Fast DDS, localhost), client spin_once loop; node: SingleThreadedExecutor")
     return [
         Figure("ik_service_p50_ms", float(np.percentile(latencies_ms, 50)), "ms", note),
         Figure("ik_service_p99_ms", float(np.percentile(latencies_ms, 99)), "ms", note),

@@ -75,6 +75,15 @@ def run() -> list[Figure]:
                           f"limits and torques; goal <= 2 ms"))
     figures.append(Figure("plan_cycle_repeat_ms", statistics.median(warm) * 1e3, "ms",
                           "median of 100, the same cycle again (arch splines cached, IK and torque check redone)"))
+    samples_1khz = plan_once().samples
+    torque_times = []
+    for _ in range(100):
+        start = time.perf_counter()
+        dynamics.torques(samples_1khz.X, samples_1khz.Xd, samples_1khz.Xdd)
+        torque_times.append(time.perf_counter() - start)
+    figures.append(Figure("plan_cycle_torque_share_ms", statistics.median(torque_times) * 1e3, "ms",
+                          f"median of 100: Par4Dynamics.torques alone (IK, Jacobians, joint rates, torques) on "
+                          f"the {samples} samples, the largest part of plan_cycle_ms"))
 
     slow_plan = _cycle(checker, slow, SLOW_CLEARANCE)
     figures.append(Figure("adept_slow_cycle_s", slow_plan.duration, "s",

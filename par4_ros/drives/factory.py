@@ -11,7 +11,7 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
-from ..config import ConfigError, load_parameters
+from ..config import ConfigError
 from ..model import Par4Model
 from .master import ActuatorTorqueModel, BridgeConfig, DriveMaster, load_can_parameters
 from .sim_drive import MotorModel, SimulatedDriveSet
@@ -82,9 +82,43 @@ def initial_positions(sim: Mapping[str, Any], model: Par4Model) -> list[float]:
 
 
 def feedforward_model(config: BridgeConfig, motors: Sequence[MotorModel]):
+    """Per-tick feed-forward (also the fallback of 'full' while holding)."""
     if config.feedforward == "none":
         return None
     return ActuatorTorqueModel([m.inertia for m in motors], motors[0].gravity_torque, motors[0].viscous_friction)
+
+
+class DynamicsTorqueModel:
+    """feedforward 'full': the Par4's inverse dynamics (par4_ros.dynamics, paper eqs. 17-35) at every
+    trajectory point. Joint states -> tool pose by FK, tool velocity through the Jacobians, tool
+    acceleration likewise; rows the model cannot evaluate (FK failure,
+    singular pose) fall back to the decoupled actuator model."""
+    # Tool acceleration: the kinematics' tool_accelerations (exact), else differentiated along the points.
+
+    def __init__(self, model: Par4Model, par4_params, fallback: ActuatorTorqueModel):
+        from ..dynamics import Par4Dynamics
+        from ..kinematics import Par4Kinematics
+        self.kinematics = Par4Kinematics(model)
+        self.dynamics = (Par4Dynamics.from_parameters(par4_params) if par4_params is not None
+                         else Par4Dynamics.load())
+        self.fallback = fallback
+        # The first FK call sets up the kinematics' initial guesses (tens of ms): not on a trajectory's time.
+        q = np.full((1, 4), 0.6)
+        self(np.zeros(1), q, np.zeros_like(q), np.zeros_like(q))
+
+    def __call__(self, times, q, qd, qdd) -> np.ndarray:
+        torques = self.fallback(q, qd, qdd)
+        fk = self.kinematics.forward(q)
+        X = np.asarray(fk.X, dtype=float)
+        Xd = np.asarray(self.kinematics.tool_velocities(q, X, qd), dtype=float)
+        if hasattr(self.kinematics, "tool_accelerations"):
+            Xdd = np.asarray(self.kinematics.tool_accelerations(q, X, qd, qdd), dtype=float)
+        else:
+            Xdd = np.gradient(Xd, times, axis=0) if len(times) > 1 else np.zeros_like(Xd)
+        breakdown = self.dynamics.torques(X, Xd, Xdd)
+        valid = np.asarray(breakdown.valid, dtype=bool) & np.all(np.isfinite(breakdown.total), axis=1)
+        torques[valid] = breakdown.total[valid]
+        return torques
 
 
 def build(params: Mapping[str, Any], model: Par4Model, par4_params=None, simulate: Optional[bool] = None,
@@ -102,6 +136,8 @@ def build(params: Mapping[str, Any], model: Par4Model, par4_params=None, simulat
             {"node_ids": list(config.node_ids), "channel": config.channel}, scaling, motors,
             node_ids=sim_node_ids, initial_positions=initial_positions(params.get("sim", {}), model))
     master = DriveMaster(config, scaling, model, torque_model=feedforward_model(config, motors))
+    if config.feedforward == "full":
+        master.trajectory_torque_model = DynamicsTorqueModel(model, par4_params, master.torque_model)
     return master, sims, f"drive model from {source}"
 
 

@@ -29,7 +29,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional
 
 import can
 import canopen
@@ -49,7 +49,7 @@ NMT_STATES = {0x00: "BOOTUP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-O
 RPDO_FORMAT = struct.Struct("<Hih")   # controlword, target position, torque offset
 TPDO1_FORMAT = struct.Struct("<Hih")  # statusword, position actual, torque actual
 TPDO2_FORMAT = struct.Struct("<i")    # velocity actual
-FEEDFORWARD_MODES = ("none", "actuator")
+FEEDFORWARD_MODES = ("none", "actuator", "full")
 INTERFACES = ("virtual", "socketcan", "pcan", "kvaser", "slcan", "ixxat", "vector", "socketcand", "gs_usb")
 
 
@@ -261,6 +261,8 @@ class DriveMaster:
         self._sync_thread: Optional[threading.Thread] = None
         self._send_lock = threading.Lock()
         self.rpdo_listeners: list[Callable[[int, np.ndarray, np.ndarray, float], None]] = []
+        # feedforward 'full': (times, q, qd, qdd) (N, 4) -> torques (N, 4), e.g. factory.DynamicsTorqueModel.
+        self.trajectory_torque_model: Optional[Callable] = None
 
     # ---------------------------------------------------------------------------------- setup
     def open(self) -> None:
@@ -497,7 +499,14 @@ class DriveMaster:
             limits = self.limits
             check_samples(trajectory, self.config.sync_period, limits.position_min, limits.position_max,
                           limits.velocity_max, self.config.max_step_per_period)
+            if self.config.feedforward == "full" and self.trajectory_torque_model is not None:
+                # The full dynamic model is too slow per tick: evaluate it once per point.
+                _, qd, qdd = trajectory.evaluate(trajectory.times)
+                trajectory.torques = self.trajectory_torque_model(trajectory.times, trajectory.positions, qd, qdd)
             with self.lock:
+                if start_time is not None and not late and trajectory.start_time < self.clock():
+                    # Checking took so long that the start has passed: start now, counted as late.
+                    trajectory.start_time, late = self.clock(), True
                 if self.mode != Mode.ENABLED or not self._enabled_all:
                     raise TrajectoryError(Code.DRIVE_FAULT, "drives not enabled" + (
                         " (fault: " + "; ".join(self.faults) + ")" if self.faults else ""))
@@ -564,6 +573,7 @@ class DriveMaster:
                 if self._stop.is_set():
                     return
                 continue
+            self._rx_time = self.clock()
             if message is None:
                 continue
             try:
@@ -710,15 +720,15 @@ class DriveMaster:
         with self.lock:
             self._tick += 1  # before the SYNC goes out: TPDOs answering it carry this tick
             self.stats.ticks += 1
+            # Safety first, on what answered the previous SYNCs (before this SYNC's answers arrive).
+            for cause in self._present_causes(self.clock()):
+                self._latch(cause)
         try:
             self._send(SYNC_COB_ID, b"")
         except can.CanError as error:
             self.stats.send_failures += 1
             self.fault(f"SYNC send failed: {error}")
-        now = self.clock()
         with self.lock:
-            for cause in self._present_causes(now):
-                self._latch(cause)
             self._update_enable_state()
             controlwords, targets, torques, trajectory = self._setpoints(evaluation_time)
         counts = self.scaling.position_to_counts(targets)
@@ -745,15 +755,30 @@ class DriveMaster:
         causes = []
         if not self.booted:
             return causes
+        # Frames waiting in our own receive queue are evidence not yet read: judge silence only when
+        # the receive thread has caught up (or has not run for a heartbeat timeout: then we are blind).
+        # A flood that keeps the queue from ever emptying defers the judgement by a heartbeat timeout at most.
+        backlog = self.bus is not None and getattr(getattr(self.bus, "queue", None), "qsize", lambda: 0)() > 0
+        if backlog and not for_reset and now - self._rx_time < self.config.heartbeat_timeout \
+                and now - self._silence_judged < self.config.heartbeat_timeout:
+            return self._judged_causes(now, for_reset, check_silence=False)
+        if not for_reset:
+            self._silence_judged = now
+        return self._judged_causes(now, for_reset, check_silence=True)
+
+    def _judged_causes(self, now: float, for_reset: bool, check_silence: bool) -> list[str]:
+        causes = []
         for k, drive in enumerate(self.drives):
             name = f"drive {drive.node_id} ({drive.joint_name})"
-            silent_ticks = self._tick - max(drive.tpdo_tick, self._resume_tick)
-            if drive.tpdo_tick >= 0 and silent_ticks > self.config.tpdo_stale_periods:
-                causes.append(f"{name}: no TPDO for more than {self.config.tpdo_stale_periods} SYNC periods")
-            elif drive.tpdo_tick < 0 and self._tick > self.config.tpdo_stale_periods + 2:
-                causes.append(f"{name}: no TPDO since start")
-            if not self._heartbeat_alive(drive, now):
-                causes.append(f"{name}: heartbeat lost (none for {self.config.heartbeat_timeout} s)")
+            if check_silence:
+                # A reset asks strictly: the grace after a stall of this process does not count.
+                silent_ticks = self._tick - max(drive.tpdo_tick, 0 if for_reset else self._resume_tick)
+                if drive.tpdo_tick >= 0 and silent_ticks > self.config.tpdo_stale_periods:
+                    causes.append(f"{name}: no TPDO for more than {self.config.tpdo_stale_periods} SYNC periods")
+                elif drive.tpdo_tick < 0 and self._tick > self.config.tpdo_stale_periods + 2:
+                    causes.append(f"{name}: no TPDO since start")
+                if not self._heartbeat_alive(drive, now, strict=for_reset):
+                    causes.append(f"{name}: heartbeat lost (none for {self.config.heartbeat_timeout} s)")
             if drive.state in (State.FAULT, State.FAULT_REACTION_ACTIVE) and not for_reset \
                     and now >= self._reset_grace_until:
                 causes.append(f"{name}: drive in {drive.state.name}" +
@@ -772,8 +797,9 @@ class DriveMaster:
                               f"{drive.following_error:.4f} rad above {self.config.following_error_limit}")
         return causes
 
-    def _heartbeat_alive(self, drive: DriveStatus, now: float) -> bool:
-        since = max(self._resume_time, self._boot_time)  # silence counts only while this process ran
+    def _heartbeat_alive(self, drive: DriveStatus, now: float, strict: bool = False) -> bool:
+        # Silence counts only while this process ran (strict: regardless).
+        since = self._boot_time if strict else max(self._resume_time, self._boot_time)
         if drive.last_heartbeat is None:
             # Before the first heartbeat after boot: allow one timeout from the configuration.
             return not (self.booted and now - since > self.config.heartbeat_timeout)
@@ -784,6 +810,8 @@ class DriveMaster:
     _resume_tick = 0
     _resume_time = 0.0
     _reset_grace_until = 0.0
+    _rx_time = 0.0  # the receive thread's last pass
+    _silence_judged = 0.0
 
     def _update_enable_state(self) -> None:
         if self.mode == Mode.ENABLED:
@@ -826,7 +854,12 @@ class DriveMaster:
             else:
                 q, qd, qdd = self.commanded.copy(), np.zeros(n), np.zeros(n)
             q = np.where(np.isfinite(q), q, actual)
-            if self.torque_model is not None:
+            precomputed = None
+            if trajectory is not None and trajectory.torques is not None:
+                precomputed = trajectory.torque_at(when - 0.5 * self.config.sync_period - trajectory.start_time)
+            if precomputed is not None:
+                torques = precomputed
+            elif self.torque_model is not None:
                 # The drive applies the offset over the period that ends at `when`: take its middle.
                 if trajectory is not None:
                     qm, qdm, qddm = trajectory.evaluate(when - 0.5 * self.config.sync_period - trajectory.start_time)

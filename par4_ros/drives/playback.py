@@ -40,6 +40,7 @@ class JointTrajectory:
     start_time: float = 0.0
     received_time: float = 0.0  # monotonic arrival, for the latency figure
     late: bool = False          # its stamp was already past on arrival
+    torques: Optional[np.ndarray] = None  # (N, J) feed-forward torque per point (N.m), if precomputed
     coefficients: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -74,6 +75,19 @@ class JointTrajectory:
     @property
     def end_time(self) -> float:
         return self.start_time + self.duration
+
+    def torque_at(self, t: float) -> Optional[np.ndarray]:
+        """Precomputed feed-forward torques, linearly interpolated at trajectory time t (None if none)."""
+        if self.torques is None:
+            return None
+        times = self.times
+        if len(times) == 1 or t <= times[0]:
+            return self.torques[0].copy()
+        if t >= times[-1]:
+            return self.torques[-1].copy()
+        k = int(np.searchsorted(times, t, side="right")) - 1
+        w = (t - times[k]) / (times[k + 1] - times[k])
+        return (1 - w) * self.torques[k] + w * self.torques[k + 1]
 
     def evaluate(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions, velocities, accelerations at trajectory times t (scalar -> (J,), array (M,) -> (M, J))."""

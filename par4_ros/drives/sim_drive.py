@@ -500,16 +500,42 @@ class FaultableVirtualBus(FastVirtualBus):
         super().send(msg, timeout)
 
 
-class SimulatedDriveSet:
-    """All simulated drives of one bus: one receive thread, one heartbeat thread."""
+class _InlineReceiver:
+    """Stands in for a virtual bus's receive queue: frames are handled in the sender's thread."""
 
-    def __init__(self, drives: Sequence[SimulatedDrive], channel: str, interface: str = "virtual"):
+    def __init__(self, handler):
+        self.handler = handler
+
+    def put(self, message, block=True, timeout=None):
+        self.handler(message)
+
+    def qsize(self) -> int:
+        return 0
+
+
+class SimulatedDriveSet:
+    """All simulated drives of one bus, with one heartbeat thread.
+
+    inline (default): frames sent to the drives are handled in the sender's thread, the way a real
+    drive answers in hardware, independent of Python's thread scheduling; the drives' answers go on the
+    bus as usual. Otherwise a receive thread of their own handles them (more realistic threading,
+    but on a loaded machine the drives then answer late when that thread waits for the GIL)."""
+
+    def __init__(self, drives: Sequence[SimulatedDrive], channel: str, interface: str = "virtual",
+                 inline: bool = True):
         if interface != "virtual":
             raise ValueError("simulated drives run on python-can's 'virtual' interface only")
         self.drives = {drive.node_id: drive for drive in drives}
         if len(self.drives) != len(drives):
             raise ValueError("duplicate node ids among the simulated drives")
         self.bus = FastVirtualBus(channel=channel)
+        self.inline = inline
+        if inline:
+            from can.interfaces.virtual import channels_lock
+            receiver = _InlineReceiver(self._handle)
+            with channels_lock:
+                self.bus.channel[self.bus.channel.index(self.bus.queue)] = receiver
+                self.bus.queue = receiver
         self.network = canopen.Network(self.bus)
         for drive in drives:
             self.network.add_node(drive.local)
@@ -521,8 +547,9 @@ class SimulatedDriveSet:
         self.ignored_frames = 0
         self.bad_frames = 0
         self._stop = threading.Event()
-        self._threads = [threading.Thread(target=self._receive_loop, name="sim-drives-rx", daemon=True),
-                         threading.Thread(target=self._heartbeat_loop, name="sim-drives-hb", daemon=True)]
+        self._threads = [threading.Thread(target=self._heartbeat_loop, name="sim-drives-hb", daemon=True)]
+        if not inline:
+            self._threads.append(threading.Thread(target=self._receive_loop, name="sim-drives-rx", daemon=True))
 
     @classmethod
     def from_parameters(cls, params: dict, scaling: JointScaling, motors: Sequence[MotorModel],
@@ -582,12 +609,16 @@ class SimulatedDriveSet:
                 message = self.bus.recv(timeout=0.05)
             except can.CanError:
                 continue
-            if message is None:
-                continue
-            try:
-                self._dispatch(message)
-            except Exception:  # a malformed frame must never stop the drives
-                self.bad_frames += 1
+            if message is not None:
+                self._handle(message)
+
+    def _handle(self, message: can.Message) -> None:
+        if self._stop.is_set():
+            return
+        try:
+            self._dispatch(message)
+        except Exception:  # a malformed frame must never stop the drives
+            self.bad_frames += 1
 
     def _dispatch(self, message: can.Message) -> None:
         cob_id, data = message.arbitration_id, bytes(message.data)

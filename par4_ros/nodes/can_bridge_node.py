@@ -13,7 +13,6 @@ import time
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
@@ -49,7 +48,7 @@ DESCRIPTIONS = {
     "heartbeat_timeout": "s without heartbeat -> quick stop", "tpdo_stale_periods": "SYNC periods without TPDO -> quick stop",
     "following_error_limit": "rad, following error -> quick stop", "max_step_per_period": "rad per SYNC period, setpoint step limit",
     "start_tolerance": "rad, a trajectory must start this close to the commanded position",
-    "feedforward": "torque feed-forward: none or actuator", "publish_rate": "Hz, joint_states",
+    "feedforward": "torque feed-forward: none, actuator (decoupled arm model) or full (Par4Dynamics)", "publish_rate": "Hz, joint_states",
     "drive_state_rate": "Hz, drive_states", "diagnostics_rate": "Hz, /diagnostics",
 }
 
@@ -132,13 +131,18 @@ class CanBridgeNode(Node):
             model = Par4Model.from_parameters(params)
         except (ConfigError, ValueError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
+        torque_model, trajectory_model = self.master.torque_model, self.master.trajectory_torque_model
+        if config.feedforward != self.master.config.feedforward:
+            motors, _ = factory.motor_models(params.get("sim", {}), params)
+            torque_model = factory.feedforward_model(config, motors)
+            trajectory_model = None
+            if config.feedforward == "full":
+                try:
+                    trajectory_model = factory.DynamicsTorqueModel(model, params, torque_model)
+                except Exception as error:  # the dynamics core missing or misconfigured
+                    return SetParametersResult(successful=False, reason=f"feedforward full unavailable: {error}")
         with self.master.lock:
-            if config.feedforward != self.master.config.feedforward:
-                if config.feedforward == "none":
-                    self.master.torque_model = None
-                elif self.master.torque_model is None:
-                    motors, _ = factory.motor_models(params.get("sim", {}), params)
-                    self.master.torque_model = factory.feedforward_model(config, motors)
+            self.master.torque_model, self.master.trajectory_torque_model = torque_model, trajectory_model
             self.master.config = config
             self.master.limits = model.limits
         return SetParametersResult(successful=True)

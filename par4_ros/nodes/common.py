@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import sys
 from typing import Any, Callable, Iterable, Mapping
 
@@ -15,7 +14,11 @@ from rcl_interfaces.msg import (  # noqa: E402
     IntegerRange,
     ParameterDescriptor,
 )
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor  # noqa: E402
+from rclpy.executors import (  # noqa: E402
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
 from rclpy.node import Node  # noqa: E402
 
 from par4_msgs.msg import ErrorCode  # noqa: E402
@@ -37,9 +40,9 @@ def declare_config_parameters(node: Node, params: Mapping[str, Any],
     descriptions = descriptions or {}
     read_only = set(read_only)
     for name, value in flatten(params).items():
-        if isinstance(value, list) and value and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                     for v in value):
-            value = [float(v) for v in value]  # a ROS double array must not mix ints and floats
+        if (isinstance(value, list) and any(isinstance(v, float) for v in value)
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+            value = [float(v) for v in value]  # [0, 0.07, 0] is a double array; [1, 2, 3, 4] stays integer
         descriptor = ParameterDescriptor(name=name, description=descriptions.get(name, ""),
                                          read_only=name in read_only)
         if name in ranges:
@@ -73,13 +76,26 @@ def success(message: str = "") -> ErrorCode:
     return error_code(Code.SUCCESS, message)
 
 
-def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, num_threads: int = 4) -> int:
-    """rclpy.init, build the node, spin it; SIGINT and SIGTERM end it cleanly with exit code 0."""
+def make_executor(kind: str = "multi", num_threads: int = 4):
+    """'multi' (callbacks in parallel) or 'single'.
+
+    rclpy 7.1's experimental EventsExecutor was tried and hung in a service round trip, so it is not offered.
+    """
+    if kind == "single":
+        return SingleThreadedExecutor()
+    return MultiThreadedExecutor(num_threads=num_threads)
+
+
+def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, executor: str = "multi",
+             num_threads: int = 4) -> int:
+    """rclpy.init, build the node, spin it; SIGINT and SIGTERM end it cleanly with exit code 0.
+
+    rclpy.init installs handlers for both signals (SignalHandlerOptions.ALL): they shut the context
+    down, which ends spin(), and the node's close() then releases its resources.
+    """
     rclpy.init(args=sys.argv if args is None else args)
     node = None
-    executor = MultiThreadedExecutor(num_threads=num_threads)
-    # rclpy handles SIGINT; make SIGTERM (what launch and process managers send) behave the same.
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    executor = make_executor(executor, num_threads)
     try:
         node = node_factory()
         executor.add_node(node)

@@ -453,7 +453,8 @@ class KinematicsNode(Node):
 
 
 def main(args=None) -> int:
-    return run_node(KinematicsNode, args)
+    # Single-threaded: lower service latency than the multi-threaded executor; callbacks are short.
+    return run_node(KinematicsNode, args, executor="single")
 
 
 if __name__ == "__main__":

@@ -15,16 +15,24 @@ aborted with code BUSY (the running goal is not preempted). Cancel, a path-toler
 lost joint_states stream bring the robot to a jerk-limited stop along its planned path, computed with
 ruckig from the commanded state at the moment the stop takes over.
 
-Each cycle goes out as its own JointTrajectory, stamped with its start time and sent while the one
-before it plays; every cycle starts and ends at rest at the pick point, so a message that arrives late
-only delays the next cycle and a node that dies leaves the robot at rest.
+Cycles go out in JointTrajectory messages of about timing.message_duration s each (whole cycles),
+stamped with their start time and sent while the one before plays; every message starts and ends at
+rest at the pick point, so a message that arrives late only delays the next cycles and a node that
+dies leaves the robot at rest. The bridge pauses its trajectory clock when it misses SYNC periods;
+the node follows that playback delay (estimated from drive_states: position + following_error is
+each drive's command) when it stamps later messages and compares joint_states with the plan.
+
+Cycle times in the result and in cycle_metrics are measured from joint_states: from the start of
+motion (the joints leave the start point by more than the goal tolerance) to the next cycle's start
+of motion; the last cycle ends when the joints have settled within the goal tolerance at the start
+point, plus the part of the plan spent inside that tolerance (final approach and dwell).
 """
 from __future__ import annotations
 
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -34,6 +42,7 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
@@ -84,6 +93,8 @@ RANGES = {
     "timing.sample_period": (2e-4, 0.05),
     "timing.check_period": (1e-4, 0.01),
     "timing.start_delay": (0.01, 10.0),
+    "timing.message_duration": (0.0, 60.0),
+    "timing.max_playback_delay": (0.0, 1.0),
     "timing.reference_rate": (1.0, 1000.0),
     "timing.state_timeout": (0.02, 60.0),
     "tolerances.path": (1e-5, math.pi),
@@ -115,6 +126,8 @@ DESCRIPTIONS = {
     "timing.sample_period": "s between JointTrajectory points",
     "timing.check_period": "s between samples checked against the limits",
     "timing.start_delay": "s from sending a trajectory to its start",
+    "timing.message_duration": "s of cycles per JointTrajectory message (at least one cycle)",
+    "timing.max_playback_delay": "s: largest bridge playback delay (paused trajectory clock) the node follows",
     "timing.reference_rate": "Hz of reference_pose (and of the execution monitor)",
     "timing.state_timeout": "s without joint_states while executing before aborting",
     "tolerances.path": "rad of joint tracking error that aborts a goal",
@@ -218,11 +231,50 @@ class Piece:
         return self.start + self.duration
 
 
+@dataclass(frozen=True)
+class CycleWindow:
+    """Where one cycle of a run sits on the timeline (pieces may carry several cycles)."""
+
+    cycle_index: int
+    start: float
+    end: float
+    trajectory: Any   # the single cycle's Cartesian trajectory (local time 0..end - start)
+
+
+class _RepeatedPlan:
+    """A checked cycle plan played `count` times in a row (joint positions for the tracking error)."""
+
+    def __init__(self, plan: JointPlan, count: int, period: float):
+        self.plan, self.count, self.period = plan, count, period
+
+    def joint_state_at(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        local = t - np.floor(np.clip(t, 0.0, None) / self.period).clip(0, self.count - 1) * self.period
+        return self.plan.joint_state_at(local)
+
+
+def _repeat_piece(single: Piece, count: int, period: float) -> Piece:
+    """count copies of a one-cycle piece back to back (the shared junction sample once)."""
+    if count == 1:
+        return single
+    trajectory = CartesianTrajectory(list(single.trajectory.segments) * count, single.trajectory.limits,
+                                     single.trajectory.time_scaling)
+    tail = slice(1, None)
+    out_t = np.concatenate([single.out_t] + [single.out_t[tail] + k * period for k in range(1, count)])
+    stack = lambda a: np.concatenate([a] + [a[tail]] * (count - 1))  # noqa: E731
+    return Piece(single.kind, single.start, trajectory, _RepeatedPlan(single.plan, count, period), out_t,
+                 stack(single.out_q), stack(single.out_qd), stack(single.out_qdd), single.cycle_index)
+
+
 class Timeline:
     """Contiguous pieces; commanded joint positions at any time (rest before and after)."""
 
     def __init__(self):
         self.pieces: list[Piece] = []
+        # Piece times are plan times; the bridge plays plan time p at wall time p + delay. It pauses its
+        # trajectory clock when it misses SYNC periods, so the delay grows; the node estimates it from
+        # joint_states (DelayEstimator) and stamps later messages with it.
+        self.delay = 0.0
 
     def add(self, piece: Piece) -> Piece:
         self.pieces.append(piece)
@@ -285,6 +337,58 @@ class _Tail:
         t = sample_times(self.duration, period)
         out = self.evaluate(t)
         return Samples(t, out[0], out[1], out[2], out[3])
+
+
+class DelayEstimator:
+    """The bridge's playback delay: how much later than stamped it plays the plan, because it pauses
+    its trajectory clock when it misses SYNC periods.
+
+    Estimated from drive_states, whose position + following_error is each drive's commanded position
+    (DriveState.msg): the time shift that best maps the plan onto those commands over the last
+    `window` s, searched around the current value within [0, maximum]. The servos' own lag does not
+    enter it (it is in the following error), so it stays in the tracking error where it belongs.
+    Without drive_states the delay stays 0.
+    """
+
+    OFFSETS = np.array([-0.002, -0.001, 0.0, 0.001, 0.002, 0.004, 0.008, 0.016, 0.032, 0.064])
+
+    def __init__(self, maximum: float, window: float = 1.0):
+        self.maximum, self.window = maximum, window
+        self.lock = threading.Lock()
+        self.samples: list[tuple[float, int, float]] = []   # (stamp, joint index, commanded)
+        self.recording = False
+
+    def add(self, stamp: float, joint: int, commanded: float) -> None:
+        with self.lock:
+            if self.recording:
+                self.samples.append((stamp, joint, commanded))
+
+    def start(self) -> None:
+        with self.lock:
+            self.samples, self.recording = [], True
+
+    def stop(self) -> None:
+        with self.lock:
+            self.samples, self.recording = [], False
+
+    def update(self, timeline: "Timeline", now: float) -> float:
+        with self.lock:
+            self.samples = [x for x in self.samples if x[0] >= now - self.window]
+            samples = np.array(self.samples) if self.samples else np.empty((0, 3))
+        if self.maximum <= 0 or len(samples) < 4:
+            return timeline.delay
+        t, joint, commanded = samples[:, 0], samples[:, 1].astype(int), samples[:, 2]
+        reference = timeline.commanded(t - timeline.delay)[np.arange(len(t)), joint]
+        if np.max(reference) - np.min(reference) < 1e-3:  # the plan rests here: nothing to learn
+            return timeline.delay
+        candidates = np.clip(timeline.delay + self.OFFSETS, 0.0, self.maximum)
+        costs = np.array([np.mean((timeline.commanded(t - c)[np.arange(len(t)), joint] - commanded) ** 2)
+                          for c in candidates])
+        best = int(np.argmin(costs))
+        current = float(costs[int(np.argmin(np.abs(candidates - timeline.delay)))])
+        if costs[best] < 0.8 * current:
+            timeline.delay = float(candidates[best])
+        return timeline.delay
 
 
 class GoalFailure(Exception):
@@ -384,7 +488,10 @@ class TrajectoryNode(Node):
         params = default_parameters()
         robot = {k: v for k, v in params.items() if k.startswith(tuple(p.rstrip(".") for p in ROBOT_PREFIXES))}
         own = {k: params[k] for k in ("motion", "cycle", "approach", "timing", "tolerances")}
-        declare_config_parameters(self, {**robot, **own}, ranges=RANGES, descriptions=DESCRIPTIONS)
+        try:
+            declare_config_parameters(self, {**robot, **own}, ranges=RANGES, descriptions=DESCRIPTIONS)
+        except InvalidParameterValueException as error:  # an override outside its declared range
+            raise SystemExit(f"trajectory: invalid parameters: {error}") from error
         try:
             self._settings = Settings.from_parameters(self._current_parameters())
         except (ConfigError, TypeError, ValueError, KeyError) as error:
@@ -408,6 +515,7 @@ class TrajectoryNode(Node):
         # Drive states are optional (a bridge that does not publish them is trusted); when they come,
         # a drive that is not OPERATION_ENABLED refuses goals and aborts a running one.
         self._drive_states: dict[str, tuple[float, int, str]] = {}
+        self._delay = DelayEstimator(self._settings.timing["max_playback_delay"])
         self.create_subscription(DriveState, "drive_states", self._on_drive_state, QoSProfile(depth=20),
                                  callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(PlanCycle, "plan_cycle", self._plan_cycle_service, callback_group=group)
@@ -466,7 +574,13 @@ class TrajectoryNode(Node):
         self._states.add(stamp if stamp > 0 else now, q, now)
 
     def _on_drive_state(self, msg: DriveState) -> None:
-        self._drive_states[msg.joint_name] = (self._now(), int(msg.state), msg.state_name)
+        now = self._now()
+        self._drive_states[msg.joint_name] = (now, int(msg.state), msg.state_name)
+        names = self._settings.model.joint_names
+        commanded = msg.position + msg.following_error
+        if msg.joint_name in names and math.isfinite(commanded):
+            stamp = stamp_to_seconds(msg.header.stamp)
+            self._delay.add(stamp if stamp > 0 else now, names.index(msg.joint_name), commanded)
 
     def _drive_problem(self) -> str:
         """Why the drives cannot move now ('' if they can or if no drive states are published)."""
@@ -556,6 +670,11 @@ class TrajectoryNode(Node):
             response.torque_limits = [float(v) for v in settings.dynamics.torque_limits]
             response.limit_kind = "per_axis" if (request.limits.per_axis or settings.limits.per_axis) else "tool_point"
             return response
+        except Exception as error:  # a service must answer, and the node must keep running
+            self.get_logger().error(f"plan_cycle failed: {error!r}")
+            response.code = error_code(Code.PLANNING_FAILED, f"internal error: {error!r}")
+            response.reason = response.code.message
+            return response
         self._fill_plan_response(response, plan, limits)
         return response
 
@@ -618,9 +737,9 @@ class TrajectoryNode(Node):
         return Piece(kind, start, trajectory, plan, samples.t, breakdown.q, breakdown.qd, breakdown.qdd,
                      cycle_index)
 
-    def _send(self, piece: Piece) -> None:
+    def _send(self, piece: Piece, delay: float = 0.0) -> None:
         msg = JointTrajectory()
-        msg.header.stamp = seconds_to_stamp(piece.start)
+        msg.header.stamp = seconds_to_stamp(piece.start + delay)
         msg.header.frame_id = self._settings.model.base_frame
         msg.joint_names = list(self._settings.model.joint_names)
         points = []
@@ -641,12 +760,13 @@ class TrajectoryNode(Node):
         msg.header.frame_id = self._settings.model.base_frame
         self._event_pub.publish(msg)
 
-    def _publish_reference(self, timeline: Timeline, t: float) -> None:
+    def _publish_reference(self, timeline: Timeline, t: float, wall: float) -> None:
+        """The planned TCP pose at plan time t, stamped with the wall time it is played at."""
         X = timeline.reference(t)
         if X is None:
             return
         msg = PoseStamped()
-        msg.header.stamp = seconds_to_stamp(t)
+        msg.header.stamp = seconds_to_stamp(wall)
         msg.header.frame_id = self._settings.model.base_frame
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in X[:3])
         msg.pose.orientation = yaw_orientation(float(X[3]))
@@ -655,7 +775,7 @@ class TrajectoryNode(Node):
     def _stop(self, timeline: Timeline, settings: Settings, reason: str) -> Piece:
         """Jerk-limited stop along the planned path, taking over shortly from now."""
         lead = min(0.05, settings.timing["start_delay"])
-        t_stop = self._now() + lead
+        t_stop = self._now() - timeline.delay + lead  # plan time
         piece = timeline.piece_at(t_stop)
         if piece is None or t_stop >= timeline.end:
             # Not moving yet, or already done: hold where the command rests (replaces what is queued).
@@ -686,7 +806,7 @@ class TrajectoryNode(Node):
         plan = settings.checker.check(trajectory)
         timeline.truncate(t_stop)
         stop = timeline.add(self._make_piece("stop", t_stop, trajectory, plan, settings))
-        self._send(stop)
+        self._send(stop, timeline.delay)
         self.get_logger().info(f"stopping ({reason}): {stop.duration:.3f} s from t = {t_stop:.3f}")
         return stop
 
@@ -701,33 +821,42 @@ class TrajectoryNode(Node):
         period = 1.0 / timing["reference_rate"]
         recorded_t: list[np.ndarray] = []
         recorded_q: list[np.ndarray] = []
+        recorded_plan_t: list[np.ndarray] = []
+        estimator = self._delay
+        estimator.maximum = timing["max_playback_delay"]
+        estimator.start()
         max_error = 0.0
         code, message = Code.SUCCESS, ""
         stopping: Piece | None = None
         while not self._closing:
-            now = self._now()
+            wall = self._now()
+            now = wall - timeline.delay  # plan time
             # Send every piece that starts before the one playing ends (one ahead).
             playing = timeline.piece_at(now)
             horizon = now + max(timing["start_delay"], playing.duration if playing else 0.0)
             for piece in timeline.pieces:
                 if not piece.sent and piece.start <= horizon:
-                    self._send(piece)
+                    self._send(piece, timeline.delay)
             t_meas, q_meas = self._states.take()
+            delay = estimator.update(timeline, wall)
             if len(t_meas):
+                plan_t = t_meas - delay
                 recorded_t.append(t_meas)
                 recorded_q.append(q_meas)
-                errors = np.abs(q_meas - timeline.commanded(t_meas))
+                recorded_plan_t.append(plan_t)
+                errors = np.abs(q_meas - timeline.commanded(plan_t))
                 worst = float(np.max(errors))
                 max_error = max(max_error, worst)
                 if stopping is None and worst > path_tolerance:
                     k = int(np.argmax(np.max(errors, axis=1)))
                     code = Code.PATH_TOLERANCE_VIOLATED
                     message = (f"joint tracking error {worst:.4g} rad above the path tolerance "
-                               f"{path_tolerance:.4g} rad at t = {t_meas[k]:.3f}")
+                               f"{path_tolerance:.4g} rad at t = {t_meas[k]:.3f} (playback delay "
+                               f"{delay * 1e3:.0f} ms)")
                     stopping = self._stop(timeline, settings, message)
                 if feedback is not None:
-                    feedback(now, t_meas[-1], q_meas[-1] - timeline.commanded(t_meas[-1:])[0])
-            if stopping is None and now - self._states.latest_receive > timing["state_timeout"]:
+                    feedback(now, plan_t[-1], q_meas[-1] - timeline.commanded(plan_t[-1:])[0])
+            if stopping is None and wall - self._states.latest_receive > timing["state_timeout"]:
                 code, message = Code.TIMED_OUT, f"no joint_states for {timing['state_timeout']:.3g} s"
                 stopping = self._stop(timeline, settings, message)
             if stopping is None:
@@ -738,32 +867,36 @@ class TrajectoryNode(Node):
             if stopping is None and goal_handle.is_cancel_requested:
                 code, message = Code.CANCELED, "canceled; stopped jerk-limited along the path"
                 stopping = self._stop(timeline, settings, "cancel requested")
-            self._publish_reference(timeline, now)
+            self._publish_reference(timeline, now, wall)
             if on_tick is not None:
                 on_tick(now, stopping is not None)
             if now >= timeline.end:
                 break
             time.sleep(period)
+        estimator.stop()
         if self._closing and code == Code.SUCCESS:
             code, message = Code.CANCELED, "node shutting down"
-        samples_t = np.concatenate(recorded_t) if recorded_t else np.empty(0)
-        samples_q = np.concatenate(recorded_q) if recorded_q else np.empty((0, 4))
-        return {"code": code, "message": message, "max_error": max_error, "t": samples_t, "q": samples_q}
+        if timeline.delay > 0:
+            self.get_logger().info(f"bridge playback delay at the end: {timeline.delay * 1e3:.0f} ms")
+        cat = lambda parts, empty: np.concatenate(parts) if parts else empty  # noqa: E731
+        return {"code": code, "message": message, "max_error": max_error, "t": cat(recorded_t, np.empty(0)),
+                "q": cat(recorded_q, np.empty((0, 4))), "tp": cat(recorded_plan_t, np.empty(0))}
 
     def _settle(self, timeline: Timeline, settings: Settings, goal_tolerance: float, goal_time: float,
                 record: dict) -> tuple[float, float | None]:
         """Wait up to goal_time after the end for every joint to be within goal_tolerance of the final
         command; returns (final error, settle time or None)."""
         target = timeline.commanded(np.array([timeline.end]))[0]
-        deadline = timeline.end + goal_time
+        deadline = timeline.end + timeline.delay + goal_time
         error = math.inf
         while True:
             t_meas, q_meas = self._states.take()
             if len(t_meas):
                 record["t"] = np.concatenate([record["t"], t_meas])
                 record["q"] = np.concatenate([record["q"], q_meas])
+                record["tp"] = np.concatenate([record["tp"], t_meas - timeline.delay])
             if len(record["t"]):
-                after = record["t"] >= timeline.end - 1e-9
+                after = record["tp"] >= timeline.end - 1e-9
                 errors = np.max(np.abs(record["q"] - target), axis=1)
                 error = float(errors[-1])
                 inside = errors <= goal_tolerance
@@ -839,46 +972,66 @@ class TrajectoryNode(Node):
         cycle_start = self._approach(timeline, settings, q_now, X_now, geometry.pick, t0)
         period = plan.duration
         n = int(request.cycles)
-        # Cycles are added as the run goes (a long run must not be built up front).
-        first = timeline.add(self._make_piece("cycle", cycle_start, plan.trajectory, plan, settings, 0))
-        template = first
-        state = {"added": 1, "started": -1, "finished": -1, "stopping": False}
+        # Several cycles go out per message (about timing.message_duration s): fewer junctions between
+        # messages, and a long run is still sent piece by piece as it goes, never built up front.
+        per_block = max(1, min(n, int(settings.timing["message_duration"] // period)))
+        single = self._make_piece("cycle", cycle_start, plan.trajectory, plan, settings, 0)
+        blocks: dict[int, Piece] = {}
+        windows: list[CycleWindow] = []
+        state = {"added": 0, "started": -1, "finished": -1, "stopping": False}
         tool_peaks = plan.tool_peaks
-        self._event(CycleEvent.RUN_START, t0, 0, timeline.end - t0 + (n - 1) * period)
 
-        def add_cycles(now: float) -> None:
+        def add_block(start: float) -> None:
+            count = min(per_block, n - state["added"])
+            if count not in blocks:
+                blocks[count] = _repeat_piece(single, count, period)
+            template = blocks[count]
+            timeline.add(Piece("cycle", start, template.trajectory, template.plan, template.out_t,
+                               template.out_q, template.out_qd, template.out_qdd, state["added"]))
+            for j in range(count):
+                windows.append(CycleWindow(state["added"] + j, start + j * period, start + (j + 1) * period,
+                                           plan.trajectory))
+            state["added"] += count
+
+        add_block(cycle_start)
+        self._event(CycleEvent.RUN_START, t0, 0, cycle_start - t0 + n * period)
+
+        def add_blocks(now: float) -> None:
             while state["added"] < n and not state["stopping"] and \
                     timeline.pieces[-1].start <= now + settings.timing["start_delay"]:
-                last = timeline.pieces[-1]
-                timeline.add(Piece("cycle", last.end, template.trajectory, template.plan, template.out_t,
-                                   template.out_q, template.out_qd, template.out_qdd, state["added"]))
-                state["added"] += 1
+                add_block(timeline.pieces[-1].end)
 
         last_feedback = [-math.inf]
 
+        def window_at(t: float) -> CycleWindow | None:
+            for window in reversed(windows):
+                if window.start <= t:
+                    return window if t <= window.end else None
+            return None
+
         def feedback(now: float, t_meas: float, joint_errors: np.ndarray) -> None:
-            piece = timeline.piece_at(t_meas)
-            if piece is None or piece.cycle_index is None or now - last_feedback[0] < 0.05:
+            window = window_at(t_meas)
+            if window is None or now - last_feedback[0] < 0.05:
                 return
             last_feedback[0] = now
-            msg = RunCycles.Feedback(cycle_index=piece.cycle_index, time_in_cycle=float(t_meas - piece.start),
+            msg = RunCycles.Feedback(cycle_index=window.cycle_index, time_in_cycle=float(t_meas - window.start),
                                      tracking_error=float(np.max(np.abs(joint_errors))),
                                      joint_errors=[float(v) for v in joint_errors])
             goal_handle.publish_feedback(msg)
 
         def on_tick(now: float, stopping: bool) -> None:
             state["stopping"] = state["stopping"] or stopping
-            add_cycles(now)
-            for piece in timeline.pieces:
-                if piece.kind != "cycle":
-                    continue
-                k = piece.cycle_index
-                if k > state["started"] and now >= piece.start:
+            add_blocks(now)
+            stop_start = timeline.pieces[-1].start if timeline.pieces[-1].kind == "stop" else math.inf
+            for window in windows[state["finished"] + 1:]:
+                k = window.cycle_index
+                if k > state["started"] and now >= window.start and window.start < stop_start:
                     state["started"] = k
-                    self._event(CycleEvent.CYCLE_START, piece.start, k, period)
-                if k > state["finished"] and now >= piece.end and k <= state["started"]:
+                    self._event(CycleEvent.CYCLE_START, window.start + timeline.delay, k, period)
+                if k > state["finished"] and now >= window.end and k <= state["started"] \
+                        and window.end <= stop_start + 1e-9:
                     state["finished"] = k
-                    self._event(CycleEvent.CYCLE_END, piece.end, k, period)
+                    self._event(CycleEvent.CYCLE_END, window.end + timeline.delay, k, period)
 
         record = self._monitor(goal_handle, timeline, settings, path_tol, on_tick, feedback)
         on_tick(self._now(), True)
@@ -889,12 +1042,11 @@ class TrajectoryNode(Node):
             code = Code.GOAL_TOLERANCE_VIOLATED
             message = (f"final joint error {final_error:.4g} rad above the goal tolerance {goal_tol:.4g} rad "
                        f"{goal_time:.3g} s after the planned end")
-        cycles = [p for p in timeline.pieces if p.kind == "cycle"]
         stop_start = timeline.pieces[-1].start if timeline.pieces[-1].kind == "stop" else math.inf
-        completed = sum(1 for p in cycles if p.end <= min(stop_start, timeline.end) + 1e-9)
-        times = self._cycle_times(cycles, completed, record, settle if code == Code.SUCCESS else None,
+        completed = sum(1 for w in windows if w.end <= min(stop_start, timeline.end) + 1e-9)
+        times = self._cycle_times(windows, completed, record, settle if code == Code.SUCCESS else None,
                                   goal_tol, plan)
-        self._publish_metrics(cycles[:completed], times, record, plan, geometry, settings, tool_peaks)
+        self._publish_metrics(windows[:completed], times, record, plan, geometry, settings, tool_peaks)
         result.cycle_times = [float(t) for t in times]
         result.planned_cycle_time = float(period)
         result.max_tracking_error = float(record["max_error"])
@@ -909,7 +1061,7 @@ class TrajectoryNode(Node):
             goal_handle.abort()
         return result
 
-    def _cycle_times(self, cycles: list[Piece], completed: int, record: dict, settle: float | None,
+    def _cycle_times(self, cycles: list["CycleWindow"], completed: int, record: dict, settle: float | None,
                      tolerance: float, plan: JointPlan) -> list[float]:
         """Measured times of the first `completed` cycles.
 
@@ -921,7 +1073,7 @@ class TrajectoryNode(Node):
         """
         if not completed or not len(record["t"]):
             return [math.nan] * completed
-        t, q = record["t"], record["q"]
+        t, q, tp = record["t"], record["q"], record["tp"]
         q_start = plan.q[0]
         distance = np.max(np.abs(q - q_start), axis=1)
         plan_distance = np.max(np.abs(plan.q - q_start), axis=1)
@@ -932,25 +1084,37 @@ class TrajectoryNode(Node):
         last = int(moving[-1])
         arrive_local = (_crossing(plan.t[::-1], plan_distance[::-1], len(plan.t) - 1 - last, tolerance)
                         if last + 1 < len(plan.t) else float(plan.t[-1]))
+        # The plan stays inside the tolerance from arrive_local of one cycle to depart_local of the
+        # next; the measured joints enter that ball (late if they lag) and leave it: the departure.
+        inside_before = plan.duration - arrive_local
         departures = []
-        # a departure is a crossing from inside the tolerance to outside (not the tail of a lagging approach)
-        leaves = np.concatenate([[False], (distance[1:] > tolerance) & (distance[:-1] <= tolerance)])
-        for piece in cycles[:completed + 1]:
-            after = np.flatnonzero((t >= piece.start) & leaves)
-            departures.append(_crossing(t, distance, int(after[0]), tolerance) if after.size else math.nan)
+        for window in cycles[:completed + 1]:
+            i0 = int(np.searchsorted(tp, window.start - inside_before))
+            inside = np.flatnonzero(distance[i0:] <= tolerance)
+            if not inside.size:
+                departures.append(math.nan)
+                continue
+            j = i0 + int(inside[0])
+            outside = np.flatnonzero(distance[j:] > tolerance)
+            departure = _crossing(t, distance, j + int(outside[0]), tolerance) if outside.size else math.nan
+            if outside.size:  # the departure must fall within its own cycle (on the plan clock)
+                k_out = j + int(outside[0])
+                departure_plan = departure + (tp[k_out] - t[k_out])
+                departure = departure if departure_plan <= window.end else math.nan
+            departures.append(departure)
         times = []
         for k in range(completed):
             if k + 1 < len(departures) and math.isfinite(departures[k + 1]):
                 times.append(departures[k + 1] - departures[k])
-            elif settle is not None and math.isfinite(departures[k]):
+            elif k == completed - 1 and settle is not None and math.isfinite(departures[k]):
                 times.append(settle - departures[k] + (plan.duration - arrive_local) + depart_local)
             else:
                 times.append(math.nan)
         return times
 
-    def _publish_metrics(self, cycles: list[Piece], times: list[float], record: dict, plan: JointPlan,
+    def _publish_metrics(self, cycles: list["CycleWindow"], times: list[float], record: dict, plan: JointPlan,
                          geometry: CycleGeometry, settings: Settings, tool_peaks: dict) -> None:
-        t, q = record["t"], record["q"]
+        t, q = record["tp"], record["q"]  # plan times: windows and planned poses are on the plan clock
         X_meas = None
         if len(t):
             fk = settings.kinematics.forward(q)
