@@ -10,7 +10,11 @@
     bitrate: 1000000            # bit/s (13 frames per SYNC at 1 kHz need about 60 % of 1 Mbit/s)
     node_ids: [1, 2, 3, 4]      # CANopen node id of the drive of joint_0..joint_3
     sync_period: 0.002          # s: SYNC and RPDO period, also the drives' interpolation period (500 Hz)
-    busy_wait: 0.0002           # s spent spinning before each SYNC deadline (the rest sleeps)
+    busy_wait: 0.0              # s spent spinning before each SYNC deadline (the rest sleeps); with
+                                # realtime_priority the kernel wakes SYNC on time, spinning only costs CPU
+    realtime_priority: 0        # SCHED_FIFO priority of the SYNC thread, e.g. 80 on the robot PC (needs
+                                # root or CAP_SYS_NICE; par4_sim and par4_sim.launch.py use 80;
+                                # falls back to normal scheduling with a warning); 0 = off
     boot_timeout: 2.0           # s to wait for a drive's boot-up message after NMT reset communication
     sdo_timeout: 0.2            # s per SDO request during configuration
     heartbeat_period: 0.05      # s: heartbeat producer time written to each drive (0x1017)
@@ -18,12 +22,16 @@
     tpdo_stale_periods: 10      # SYNC periods without a TPDO from a drive before a quick stop (Python on
                                 # a loaded 2-core machine: 3 trips on scheduler gaps of the receive thread)
     following_error_limit: 0.05 # rad at the arm: commanded minus actual above this -> quick stop
+    following_error_periods: 2  # ... in this many TPDO samples in a row (as the drives' 0x6066 time out)
     max_step_per_period: 0.07   # rad at the arm per SYNC period (35 rad/s at 500 Hz, above the 30 rad/s limit)
     start_tolerance: 0.02       # rad: a trajectory must start this close to the commanded position
     enable_timeout: 1.0         # s for the drives to reach OPERATION_ENABLED after `enable`
     feedforward: actuator       # torque feed-forward: none; actuator (the decoupled I qdd + b qd - gravity of each
                                 # arm, what the simulated drives model); full (Par4Dynamics per point, for a real robot)
     quick_stop_deceleration: 500.0  # rad/s^2 at the arm, written to the drives (0x6085)
+    publish_rate: 200.0         # Hz of joint_states
+    drive_state_rate: 50.0      # Hz of drive_states (the trajectory node's path error is their following error)
+    diagnostics_rate: 2.0       # Hz of /diagnostics
     drives:                     # per joint, joint_0..joint_3
       encoder_resolution: [1048576, 1048576, 1048576, 1048576]  # counts per motor revolution (20 bit)
       gear_ratio: [10.0, 10.0, 10.0, 10.0]   # motor revolutions per arm revolution
@@ -40,3 +48,5 @@
       damping: 0.9               # damping ratio of the position loop
       viscous_friction: 0.2      # N.m s/rad at the arm
       initial_position: [0.6, 0.6, 0.6, 0.6]  # rad: where the simulated arms rest at start
+      lockstep: true             # physics clocked by SYNC: a stall of this (Python) process pauses the
+                                 # simulated robot with its trajectory; false: physics on the wall clock

@@ -38,7 +38,7 @@
       check_period: 0.001         # s between samples checked against the limits (kinematics, torques)
       start_delay: 0.15           # s from sending a trajectory to its start time (transport margin)
       message_duration: 1.0       # s of cycles per JointTrajectory message (at least one cycle)
-      max_playback_delay: 0.1     # s: the bridge pauses its trajectory clock when it misses SYNC periods;
+      max_playback_delay: 0.5     # s: the bridge pauses its trajectory clock when it misses SYNC periods;
                                   # the node follows that delay (estimated from drive_states) up to this
       reference_rate: 100.0       # Hz of reference_pose while executing
       state_timeout: 0.5          # s without joint_states while executing: abort with TIMED_OUT

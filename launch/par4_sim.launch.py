@@ -31,7 +31,7 @@ def generate_launch_description():
                                os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")),
         node("kinematics"),
         node("trajectory"),
-        node("can_bridge", {"simulate": True}),
+        node("can_bridge", {"simulate": True, "realtime_priority": 80}),
         # Bags go to par4_cycles_<date-time> in the working directory, as `ros2 bag record` does.
         node("cycle_recorder", condition=IfCondition(LaunchConfiguration("record"))),
     ])

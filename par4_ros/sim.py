@@ -17,6 +17,7 @@ import time
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
+from .codes import Code  # noqa: E402
 from .config import config_path  # noqa: E402
 from .processes import ManagedProcess, executable_path, ros_args  # noqa: E402
 
@@ -45,7 +46,8 @@ def parse_args(argv):
 def start_stack(out: pathlib.Path, namespace: str) -> list[ManagedProcess]:
     params = [str(config_path(name)) for name in CONFIG_FILES if config_path(name).exists()]
     overrides = {
-        "can_bridge": {"simulate": True},
+        # Real-time SYNC: the four node processes share two cores here.
+        "can_bridge": {"simulate": True, "realtime_priority": 80},
         "cycle_recorder": {"output": str(out / "bag")},
     }
     processes = []
@@ -70,7 +72,7 @@ def operate(args, namespace: str) -> dict:
     from std_srvs.srv import Trigger
 
     from par4_msgs.action import RunCycles
-    from par4_msgs.msg import CycleSpec, ErrorCode, MotionLimits
+    from par4_msgs.msg import CycleSpec, MotionLimits
 
     rclpy.init(args=[])
     node = rclpy.create_node("par4_sim", namespace=namespace or None)
@@ -123,14 +125,20 @@ def operate(args, namespace: str) -> dict:
         if not result_future.done():
             raise RuntimeError("run_cycles did not finish in time")
         result = result_future.result().result
-        code_names = {getattr(ErrorCode, n): n for n in dir(ErrorCode) if n.isupper()}
         call(disable, Trigger.Request(), "disable drives")
-        return {"code": code_names.get(result.code.val, str(result.code.val)), "message": result.code.message,
+        return {"code": _code_name(result.code.val), "message": result.code.message,
                 "cycle_times": list(result.cycle_times), "planned": result.planned_cycle_time,
                 "max_tracking_error": result.max_tracking_error, "time_scaling": result.time_scaling}
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _code_name(value: int) -> str:
+    try:
+        return Code(value).name
+    except ValueError:
+        return f"code {value}"
 
 
 def report(outcome: dict, analysis_output: str, out: pathlib.Path) -> None:

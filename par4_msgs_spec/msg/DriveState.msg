@@ -25,3 +25,5 @@ float64 position            # rad at the arm (joint convention of par4-model.md)
 float64 velocity            # rad/s
 float64 torque              # N.m at the arm
 float64 following_error     # rad, commanded minus actual position
+float64 playback_delay      # s: the bridge plays stamped trajectories this much late (its trajectory
+                            # clock pauses for missed SYNC periods and late arrivals); 0 when on time

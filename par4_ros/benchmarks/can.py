@@ -29,6 +29,7 @@ def stream(period: float, seconds: float) -> dict:
     params = factory.default_parameters()
     params["channel"] = f"bench_can_{int(1 / period)}hz_{os.getpid()}"
     params["sync_period"] = period
+    params["realtime_priority"] = 80  # as par4_sim runs it (SCHED_FIFO SYNC thread)
     model = Par4Model.load()
     master, sims, _ = factory.build(params, model)
     sims.start()

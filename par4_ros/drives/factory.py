@@ -135,6 +135,11 @@ def build(params: Mapping[str, Any], model: Par4Model, par4_params=None, simulat
         sims = SimulatedDriveSet.from_parameters(
             {"node_ids": list(config.node_ids), "channel": config.channel}, scaling, motors,
             node_ids=sim_node_ids, initial_positions=initial_positions(params.get("sim", {}), model))
+        lockstep = params.get("sim", {}).get("lockstep", False)
+        if not isinstance(lockstep, bool):
+            raise ConfigError(f"sim.lockstep: expected true or false, got {lockstep!r}")
+        for drive in sims.drives.values():
+            drive.lockstep = lockstep
     master = DriveMaster(config, scaling, model, torque_model=feedforward_model(config, motors))
     if config.feedforward == "full":
         master.trajectory_torque_model = DynamicsTorqueModel(model, par4_params, master.torque_model)

@@ -25,6 +25,7 @@ import collections
 import enum
 import math
 import struct
+import os
 import sys
 import threading
 import time
@@ -77,6 +78,8 @@ class BridgeConfig:
     enable_timeout: float = 1.0
     feedforward: str = "actuator"
     quick_stop_deceleration: float = 500.0
+    realtime_priority: int = 0  # SCHED_FIFO priority of the SYNC thread (0 = normal scheduling)
+    following_error_periods: int = 2  # TPDO samples in a row the following error must persist (0x6066)
 
     # (lo, hi) ranges, also used for the ROS parameter descriptors.
     RANGES = {
@@ -84,7 +87,7 @@ class BridgeConfig:
         "boot_timeout": (0.05, 30.0), "sdo_timeout": (0.01, 5.0), "heartbeat_period": (0.005, 1.0),
         "heartbeat_timeout": (0.01, 5.0), "tpdo_stale_periods": (1, 100), "following_error_limit": (0.001, 0.5),
         "max_step_per_period": (0.0001, 0.2), "start_tolerance": (0.0, 0.2), "enable_timeout": (0.05, 10.0),
-        "quick_stop_deceleration": (10.0, 100000.0),
+        "quick_stop_deceleration": (10.0, 100000.0), "realtime_priority": (0, 99), "following_error_periods": (1, 100),
     }
 
     @classmethod
@@ -488,6 +491,8 @@ class DriveMaster:
         start_time (None or past: now). Returns (Code, message); nothing is queued unless SUCCESS."""
         now = self.clock()
         received = now if received_time is None else received_time
+        if start_time is not None:
+            start_time = self.player.stream_start_time(start_time, now)
         try:
             late = start_time is not None and start_time < now
             trajectory = JointTrajectory(times, positions, velocities, accelerations,
@@ -520,6 +525,9 @@ class DriveMaster:
                 self.stats.trajectories_accepted += 1
                 if late:
                     self.stats.trajectories_late += 1
+                    if start_time is not None:
+                        # Started after its (stream) stamp: the plan plays that much later from now on.
+                        self.player.stream_delay += trajectory.start_time - start_time
         except TrajectoryError as error:
             with self.lock:
                 self.stats.trajectories_rejected += 1
@@ -680,6 +688,24 @@ class DriveMaster:
         # SYNC period: a waiting SYNC thread would miss periods behind the receive threads.
         if sys.getswitchinterval() > SWITCH_INTERVAL:
             sys.setswitchinterval(SWITCH_INTERVAL)
+        if self.config.realtime_priority > 0:
+            # Other processes on the machine (the other nodes, DDS) must not delay SYNC: real-time
+            # scheduling for this thread only (Linux applies it to the calling thread).
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.config.realtime_priority))
+                # The other threads of this process share the GIL with SYNC: if one of them is preempted
+                # by another process while it holds the GIL, SYNC waits (priority inversion). They get
+                # the lowest real-time priority, below SYNC.
+                own = threading.get_native_id()
+                for task in os.listdir("/proc/self/task"):
+                    if int(task) != own:
+                        try:
+                            os.sched_setscheduler(int(task), os.SCHED_FIFO, os.sched_param(1))
+                        except OSError:
+                            pass
+                self._event(f"SYNC thread runs SCHED_FIFO priority {self.config.realtime_priority}")
+            except (AttributeError, OSError) as error:
+                self._event(f"real-time priority not available ({error}); SYNC runs with normal scheduling")
         period, busy = self.config.sync_period, self.config.busy_wait
         clock, stop = self.clock, self._sync_stop
         start = clock()
@@ -791,8 +817,12 @@ class DriveMaster:
             emergency = self._emcy_pending.pop(0)
             drive = self._by_node[emergency.node_id]
             self._latch(f"drive {drive.node_id} ({drive.joint_name}): EMCY {emergency.text}")
+        over = getattr(self, "_following_over", None) or [0] * len(self.drives)
         for k, drive in enumerate(self.drives):
-            if abs(drive.following_error) > self.config.following_error_limit:
+            # As a drive's following error time out (0x6066): the error must persist for
+            # following_error_periods SYNC periods, so one misaligned sample after a stall is no fault.
+            persistent = over[k] >= self.config.following_error_periods
+            if abs(drive.following_error) > self.config.following_error_limit and (persistent or for_reset):
                 causes.append(f"drive {drive.node_id} ({drive.joint_name}): following error "
                               f"{drive.following_error:.4f} rad above {self.config.following_error_limit}")
         return causes
@@ -903,8 +933,18 @@ class DriveMaster:
                 drive.following_error = 0.0
             return
         targets = dict(self._targets)
+        if getattr(self, "_following_over", None) is None:
+            self._following_over = [0] * len(self.drives)  # consecutive TPDO samples above the window
+            self._following_sample = [None] * len(self.drives)
         for k, drive in enumerate(self.drives):
             reference = targets.get(drive.tpdo_tick - 2)
             if reference is None or not math.isfinite(actual[k]):
                 continue
             drive.following_error = float(reference[k] - actual[k])
+            if drive.tpdo_tick == self._following_sample[k]:
+                continue  # no new TPDO from this drive: the same sample must not count twice
+            if drive.tpdo_tick < self._resume_tick + 2:
+                continue  # answers to SYNCs around a stall pair with an uncertain target: not judged
+            self._following_sample[k] = drive.tpdo_tick
+            exceeded = abs(drive.following_error) > self.config.following_error_limit
+            self._following_over[k] = self._following_over[k] + 1 if exceeded else 0

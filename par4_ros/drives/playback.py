@@ -173,6 +173,9 @@ class TrajectoryPlayer:
         self._lock = threading.Lock()
         self._current: Optional[JointTrajectory] = None
         self._pending: list[JointTrajectory] = []  # sorted by start_time
+        # Pause accumulated since the stream of back-to-back trajectories began: a stamped trajectory
+        # that continues the stream is on the same (paused) clock, so it is shifted by as much.
+        self.stream_delay = 0.0
 
     def submit(self, trajectory: JointTrajectory) -> None:
         with self._lock:
@@ -186,11 +189,26 @@ class TrajectoryPlayer:
         with self._lock:
             for trajectory in ([self._current] if self._current is not None else []) + self._pending:
                 trajectory.start_time += delay
+            self.stream_delay += delay
+
+    def continuing(self, now: float) -> bool:
+        """True while a trajectory plays or waits: a new one then continues the stream."""
+        with self._lock:
+            return bool(self._pending) or (self._current is not None and now <= self._current.end_time)
+
+    def stream_start_time(self, stamp: float, now: float) -> float:
+        """Where a trajectory stamped `stamp` (on the planner's clock) plays on the bridge's clock."""
+        if self.continuing(now):
+            return stamp + self.stream_delay
+        with self._lock:
+            self.stream_delay = 0.0  # idle: a new stream starts on time
+        return stamp
 
     def clear(self) -> None:
         with self._lock:
             self._current = None
             self._pending = []
+            self.stream_delay = 0.0
 
     def active_at(self, now: float) -> Optional[JointTrajectory]:
         """The trajectory that governs time `now` (promoting queued ones whose start has come)."""

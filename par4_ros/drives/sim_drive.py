@@ -159,6 +159,10 @@ class SimulatedDrive:
         if not 1 <= node_id <= 127:
             raise ValueError(f"node id must be 1..127, got {node_id}")
         self.node_id = node_id
+        # lockstep: the simulated physics is clocked by SYNC (one interpolation period per SYNC), so a
+        # stall of this Python process pauses robot and trajectory together instead of letting the arm
+        # run on against a held target; off: the physics follows the wall clock between SYNCs.
+        self.lockstep = False
         self.scaling = scaling  # one joint
         self.motor = motor
         self.rated_torque = float(scaling.rated_torque[0])
@@ -399,7 +403,10 @@ class SimulatedDrive:
             self.last_sync_time = now
             return
         period = self.interpolation_period
-        dt = period if self.last_sync_time is None else min(max(now - self.last_sync_time, 0.0), MAX_CATCH_UP_S)
+        if self.lockstep or self.last_sync_time is None:
+            dt = period  # the plant advances one period per SYNC, stalls of this process included
+        else:
+            dt = min(max(now - self.last_sync_time, 0.0), MAX_CATCH_UP_S)
         self.last_sync_time = now
         self.sync_count += 1
         self._integrate(dt, period)

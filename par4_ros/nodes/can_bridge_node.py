@@ -9,6 +9,7 @@ drives are never enabled without `enable`.
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Any
 
@@ -33,7 +34,7 @@ from ..model import Par4Model
 from .common import declare_config_parameters, run_node
 
 # Changing these needs a new bus/boot: read-only while the node runs.
-STATIC = ("simulate", "interface", "channel", "bitrate", "node_ids", "sync_period", "busy_wait",
+STATIC = ("simulate", "interface", "channel", "bitrate", "node_ids", "sync_period", "busy_wait", "realtime_priority",
           "boot_timeout", "sdo_timeout", "heartbeat_period", "publish_rate", "drive_state_rate",
           "diagnostics_rate", "joint_names", "base_frame", "tool_frame")
 STATIC_PREFIXES = ("drives.", "sim.", "geometry.", "dynamics.")
@@ -78,6 +79,13 @@ class CanBridgeNode(Node):
         params = self._current_parameters()
         self.model = Par4Model.from_parameters(params)
         self.master, self.sims, note = factory.build(params, self.model, par4_params=params)
+        if self.master.config.realtime_priority > 0:
+            # Threads created from here on (the executor's) inherit the lowest real-time priority, so
+            # none of them is preempted by another process while holding the GIL that SYNC waits for.
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            except (AttributeError, OSError) as error:
+                self.get_logger().warn(f"real-time scheduling not available ({error}): SYNC may be late")
         self.get_logger().info(f"{'simulated' if self.sims else 'real'} drives on {params['interface']}:"
                                f"{params['channel']}, {note}")
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -192,7 +200,9 @@ class CanBridgeNode(Node):
         stamp = Time.from_msg(message.header.stamp)
         start = None
         if stamp.nanoseconds != 0:
-            start = arrival + (stamp - self.get_clock().now()).nanoseconds * 1e-9
+            # Both clocks read together: the stamp (ROS time) maps onto the bridge's monotonic clock
+            # exactly, however long the message took to arrive and parse.
+            start = time.monotonic() + (stamp - self.get_clock().now()).nanoseconds * 1e-9
         return self.master.submit_trajectory(times, positions, velocities, accelerations,
                                              start_time=start, received_time=arrival)
 
@@ -243,6 +253,7 @@ class CanBridgeNode(Node):
             message.velocity = float(drive.velocity)
             message.torque = float(drive.torque)
             message.following_error = float(drive.following_error)
+            message.playback_delay = float(self.master.player.stream_delay)
             self.drive_states_pub.publish(message)
 
     def _publish_diagnostics(self) -> None:
@@ -293,6 +304,13 @@ class CanBridgeNode(Node):
 
     def close(self) -> None:
         """Quick stop and disable the drives, close the bus (run_node calls this on shutdown)."""
+        stats = self.master.stats
+        stalls = list(stats.stalls)
+        # printed, not logged: the rclpy context may already be gone at shutdown
+        print(f"[can_bridge] SYNC summary: {stats.ticks} ticks, {stats.missed_periods} missed periods, "
+              f"p99 lateness {self.master.lateness_percentile(99) * 1e3:.3f} ms, longest stall "
+              f"{max(stalls, default=0.0) * 1e3:.1f} ms, playback delay {stats.playback_delay * 1e3:.0f} ms, "
+              f"{stats.clamped_setpoints} clamped setpoints", flush=True)
         self.master.close()
         if self.sims is not None:
             self.sims.stop()

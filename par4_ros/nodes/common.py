@@ -102,6 +102,10 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, ex
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # A signal can shut the context down while the executor takes a message; that is a stop, not a crash.
+        if rclpy.ok():
+            raise
     finally:
         close = getattr(node, "close", None)
         if callable(close):

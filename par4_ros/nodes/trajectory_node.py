@@ -273,7 +273,8 @@ class Timeline:
         self.pieces: list[Piece] = []
         # Piece times are plan times; the bridge plays plan time p at wall time p + delay. It pauses its
         # trajectory clock when it misses SYNC periods, so the delay grows; the node estimates it from
-        # joint_states (DelayEstimator) and stamps later messages with it.
+        # drive_states (DelayEstimator) to compare measured against plan; the bridge itself shifts the
+        # later pieces of a stream by its delay.
         self.delay = 0.0
 
     def add(self, piece: Piece) -> Piece:
@@ -515,6 +516,8 @@ class TrajectoryNode(Node):
         # Drive states are optional (a bridge that does not publish them is trusted); when they come,
         # a drive that is not OPERATION_ENABLED refuses goals and aborts a running one.
         self._drive_states: dict[str, tuple[float, int, str]] = {}
+        self._following: dict[int, tuple[float, float]] = {}  # joint index -> (received, following error)
+        self._reported_delay = (-math.inf, 0.0)  # (received, the bridge's playback delay)
         self._delay = DelayEstimator(self._settings.timing["max_playback_delay"])
         self.create_subscription(DriveState, "drive_states", self._on_drive_state, QoSProfile(depth=20),
                                  callback_group=MutuallyExclusiveCallbackGroup())
@@ -578,9 +581,25 @@ class TrajectoryNode(Node):
         self._drive_states[msg.joint_name] = (now, int(msg.state), msg.state_name)
         names = self._settings.model.joint_names
         commanded = msg.position + msg.following_error
+        if msg.joint_name in names and math.isfinite(msg.following_error):
+            self._following[names.index(msg.joint_name)] = (now, msg.following_error)
+        if math.isfinite(msg.playback_delay) and msg.playback_delay >= 0:
+            self._reported_delay = (now, msg.playback_delay)
         if msg.joint_name in names and math.isfinite(commanded):
             stamp = stamp_to_seconds(msg.header.stamp)
             self._delay.add(stamp if stamp > 0 else now, names.index(msg.joint_name), commanded)
+
+    def _following_errors(self, now: float, max_age: float = 0.1) -> np.ndarray | None:
+        """The drives' following errors (commanded on the bridge's clock minus actual), if all are fresh.
+
+        The bridge plays the trajectory on its own clock, as a trajectory controller does, so this is the
+        path error FollowJointTrajectory checks; comparing joint_states with the plan instead would count
+        the bridge's playback delay (paused for missed SYNC periods) as error.
+        """
+        entries = [self._following.get(k) for k in range(4)]
+        if any(entry is None or now - entry[0] > max_age for entry in entries):
+            return None
+        return np.array([entry[1] for entry in entries])
 
     def _drive_problem(self) -> str:
         """Why the drives cannot move now ('' if they can or if no drive states are published)."""
@@ -737,9 +756,11 @@ class TrajectoryNode(Node):
         return Piece(kind, start, trajectory, plan, samples.t, breakdown.q, breakdown.qd, breakdown.qdd,
                      cycle_index)
 
-    def _send(self, piece: Piece, delay: float = 0.0) -> None:
+    def _send(self, piece: Piece) -> None:
+        # Stamps are plan times: the bridge adds its own playback delay (paused clock) to a trajectory
+        # that continues the one playing, so back-to-back pieces join exactly.
         msg = JointTrajectory()
-        msg.header.stamp = seconds_to_stamp(piece.start + delay)
+        msg.header.stamp = seconds_to_stamp(piece.start)
         msg.header.frame_id = self._settings.model.base_frame
         msg.joint_names = list(self._settings.model.joint_names)
         points = []
@@ -806,7 +827,7 @@ class TrajectoryNode(Node):
         plan = settings.checker.check(trajectory)
         timeline.truncate(t_stop)
         stop = timeline.add(self._make_piece("stop", t_stop, trajectory, plan, settings))
-        self._send(stop, timeline.delay)
+        self._send(stop)
         self.get_logger().info(f"stopping ({reason}): {stop.duration:.3f} s from t = {t_stop:.3f}")
         return stop
 
@@ -836,26 +857,35 @@ class TrajectoryNode(Node):
             horizon = now + max(timing["start_delay"], playing.duration if playing else 0.0)
             for piece in timeline.pieces:
                 if not piece.sent and piece.start <= horizon:
-                    self._send(piece, timeline.delay)
+                    self._send(piece)
             t_meas, q_meas = self._states.take()
-            delay = estimator.update(timeline, wall)
+            reported_at, reported = self._reported_delay
+            if wall - reported_at < 0.2:  # the bridge says how late it plays: exact, no estimate needed
+                timeline.delay = delay = reported
+            else:
+                delay = estimator.update(timeline, wall)
             if len(t_meas):
                 plan_t = t_meas - delay
                 recorded_t.append(t_meas)
                 recorded_q.append(q_meas)
                 recorded_plan_t.append(plan_t)
                 errors = np.abs(q_meas - timeline.commanded(plan_t))
+                # Judged on receipt times: after a stall of this process a generous age is needed.
+                following = self._following_errors(wall, max_age=timing["state_timeout"])
+                current = (q_meas[-1] - timeline.commanded(plan_t[-1:])[0]) if following is None else following
+                if following is not None:
+                    errors = np.abs(following)[None, :]
                 worst = float(np.max(errors))
                 max_error = max(max_error, worst)
                 if stopping is None and worst > path_tolerance:
-                    k = int(np.argmax(np.max(errors, axis=1)))
+                    k = min(int(np.argmax(np.max(errors, axis=1))), len(t_meas) - 1)
                     code = Code.PATH_TOLERANCE_VIOLATED
                     message = (f"joint tracking error {worst:.4g} rad above the path tolerance "
                                f"{path_tolerance:.4g} rad at t = {t_meas[k]:.3f} (playback delay "
                                f"{delay * 1e3:.0f} ms)")
                     stopping = self._stop(timeline, settings, message)
                 if feedback is not None:
-                    feedback(now, plan_t[-1], q_meas[-1] - timeline.commanded(plan_t[-1:])[0])
+                    feedback(now, plan_t[-1], current)
             if stopping is None and wall - self._states.latest_receive > timing["state_timeout"]:
                 code, message = Code.TIMED_OUT, f"no joint_states for {timing['state_timeout']:.3g} s"
                 stopping = self._stop(timeline, settings, message)
