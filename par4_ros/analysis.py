@@ -5,7 +5,18 @@ Inputs, by topic (relative names, found under any one namespace of the bag):
 - joint_trajectory (trajectory_msgs/JointTrajectory): the plan, q, qd, qdd per point; a later
   trajectory replaces an earlier one from its start on (the bridge's semantics). reference_pose
   (PoseStamped) stands in for it when no trajectory was recorded;
-- joint_states (sensor_msgs/JointState): the measured joints (effort = measured torque, if given).
+- joint_states (sensor_msgs/JointState): the measured joints (effort = measured torque, if given);
+- drive_states (par4_msgs/DriveState, optional): each drive's following_error and the bridge's
+  playback_delay (its trajectory clock pauses when the SYNC loop misses periods, so plan time p plays
+  at wall time p + playback_delay).
+
+Alignment. With playback_delay in drive_states ("playback_delay" alignment) every measured sample at
+wall time t is compared with the plan at p = t - d(t), d the delay in force then (piecewise constant,
+held from the drive_states stream; each step is placed at the stall, the largest gap of joint_states
+between the drive states before and after it). The cycle marks (the trajectory node's estimates of
+wall times) go to the plan's clock the same way and snap to the plan's own cycle boundaries (each
+trajectory's start plus whole planned durations). Without it ("constant" alignment, bags of other
+software or older ones) measured and planned are compared at the same instant, as before.
 
 Per cycle: cycle time (planned, and measured: commanded start to the measured tool point's return
 within settle_tolerance of the end point), peak tool speed, acceleration (m/s^2 and G) and jerk of
@@ -31,7 +42,10 @@ STANDARD_GRAVITY = 9.80665
 CYCLE_START, CYCLE_END, RUN_END = 1, 2, 3
 PLAN_TOPICS = ("joint_trajectory", "reference_pose")
 REQUIRED = ("cycle_events", "joint_states")
-TOPICS = ("cycle_events", "joint_states", "joint_trajectory", "reference_pose", "tcp_pose", "cycle_metrics")
+TOPICS = ("cycle_events", "joint_states", "joint_trajectory", "reference_pose", "tcp_pose", "cycle_metrics",
+          "drive_states")
+ALIGN_PLAYBACK, ALIGN_CONSTANT = "playback_delay", "constant"
+RESIDUAL_LEAD = 0.020  # s: how far ahead of the plan measured samples may seem once the delay is out
 
 
 class AnalysisError(ValueError):
@@ -48,6 +62,7 @@ class Plan:
     qdd: np.ndarray | None
     X: np.ndarray | None = None   # (N, 4) tool pose, filled by the analysis (FK) or from poses
     source: str = "joint_trajectory"
+    pieces: list[tuple[float, float]] = field(default_factory=list)  # (start, end) s of each trajectory
 
 
 @dataclass
@@ -55,6 +70,13 @@ class Measured:
     t: np.ndarray                 # (M,) s
     q: np.ndarray                 # (M, 4) rad
     effort: np.ndarray | None     # (M, 4) N m, None if not recorded
+
+
+@dataclass
+class DriveStates:
+    t: np.ndarray                 # (K,) s, sorted
+    following_error: np.ndarray   # (K,) rad, of whichever drive published
+    playback_delay: np.ndarray | None  # (K,) s, None if the bag's DriveState has no such field
 
 
 @dataclass
@@ -72,6 +94,7 @@ class RunData:
     cycles: list[CycleMark]
     namespace: str
     reported_metrics: dict[int, dict[str, float]] = field(default_factory=dict)
+    drives: DriveStates | None = None
 
 
 def _stamp(header, fallback_ns: int) -> float:
@@ -160,7 +183,25 @@ def load_run(path: str | pathlib.Path, namespace: str | None = None, model: Par4
         msg = item.message
         reported[int(msg.cycle_index)] = {"cycle_time": float(msg.cycle_time),
                                           "planned_cycle_time": float(msg.planned_cycle_time)}
-    return RunData(plan, measured, marks, chosen_ns, reported)
+    drives = _drive_states(data.get(topics.get("drive_states", ""), []))
+    return RunData(plan, measured, marks, chosen_ns, reported, drives)
+
+
+def _drive_states(items) -> DriveStates | None:
+    rows = []
+    has_delay = bool(items) and all(hasattr(item.message, "playback_delay") for item in items)
+    for order, item in enumerate(items):
+        msg = item.message
+        delay = float(msg.playback_delay) if has_delay else math.nan
+        rows.append((_stamp(msg.header, item.log_time_ns), order, float(msg.following_error), delay))
+    if not rows:
+        return None
+    rows.sort()  # by stamp, then receive order
+    array = np.asarray(rows, dtype=float)
+    delay = array[:, 3]
+    if has_delay and not np.all(np.isfinite(delay)):
+        raise AnalysisError("drive_states: playback_delay holds non-finite values")
+    return DriveStates(array[:, 0], array[:, 2], delay if has_delay else None)
 
 
 def _cycle_marks(events) -> list[CycleMark]:
@@ -237,8 +278,9 @@ def _plan_from_trajectories(items, joint_names, topic) -> Plan:
         if have_qdd:
             qdds.append(qdd[keep])
     t = np.concatenate(ts)
+    spans = [(start, float(t_piece[-1])) for start, t_piece, *_ in pieces]
     return Plan(t, np.concatenate(qs), np.concatenate(qds) if have_qd else None,
-                np.concatenate(qdds) if have_qdd else None)
+                np.concatenate(qdds) if have_qdd else None, pieces=spans)
 
 
 def _plan_from_poses(items) -> Plan:
@@ -263,9 +305,11 @@ def _plan_from_poses(items) -> Plan:
 @dataclass
 class CycleReport:
     index: int
-    start: float                    # s, since the first cycle's start
+    start: float                    # s, since the first cycle's start (plan clock when aligned)
     planned_cycle_time: float       # s
-    cycle_time: float               # s, measured (NaN: never settled within the tolerance)
+    cycle_time: float               # s, measured on the plan's clock: what the robot did (NaN: never settled)
+    wall_cycle_time: float          # s, the same on the wall clock, the bridge's pauses included
+    playback_delay_added: float     # s, the bridge's pauses during the cycle (NaN: not recorded)
     peak_speed: float               # m/s of the tool point, plan
     peak_acceleration: float        # m/s^2, plan
     peak_acceleration_g: float      # in units of standard gravity
@@ -275,9 +319,11 @@ class CycleReport:
     rms_joint_tracking_error: float  # rad
     max_tool_tracking_error: float   # m, |plan - FK(measured)| of the tool point
     rms_tool_tracking_error: float   # m
-    tracking_delay: float           # s, shift that best aligns measured with planned joints
-    overshoot: float                # m, largest excursion past an end point along its approach
-    overshoot_axis: str             # x, y or z ('' if none)
+    tracking_delay: float           # s, shift that best aligns measured with planned joints (after the
+                                    # playback delay is taken out: the servos' own lag)
+    overshoot: float                # m, largest excursion past an end point along its approach direction
+    overshoot_axis: str             # x, y or z: the main axis of that approach ('' if none)
+    max_following_error: float      # rad, max |following_error| of the drives (NaN: no drive_states)
     peak_torques: list[float]       # N m per motor, dynamic model along the plan
     torque_limits: list[float]      # N m per motor
     torque_ratio: float             # max over motors of peak / limit
@@ -306,7 +352,10 @@ class AnalysisResult:
     measured_X: np.ndarray          # (M, 4) FK of the measured joints
     plan_torques: np.ndarray        # (N, 4) along the plan
     torque_limits: np.ndarray       # (4,)
-    t0: float                       # s, start of the first cycle (plots use t - t0)
+    t0: float                       # s, start of the first cycle on the plan's clock (plots use t - t0)
+    alignment: str = ALIGN_CONSTANT  # how measured samples were put on the plan's clock
+    measured_plan_t: np.ndarray | None = None  # (M,) s, plan time of each measured sample
+    measured_delay: np.ndarray | None = None   # (M,) s, playback delay in force at each measured sample
 
 
 @dataclass(frozen=True)
@@ -342,8 +391,8 @@ def _interp(t_new: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
                      for k in range(values.shape[1])], axis=1)
 
 
-def _tracking_delay(t_meas, q_meas, t_plan, q_plan, max_delay) -> float:
-    """Shift tau in [0, max_delay] minimising the mean square of q_meas(t) - q_plan(t - tau).
+def _tracking_delay(t_meas, q_meas, t_plan, q_plan, max_delay, min_delay=0.0) -> float:
+    """Shift tau in [min_delay, max_delay] minimising the mean square of q_meas(t) - q_plan(t - tau).
 
     A 1 ms grid over the whole range, a 0.05 ms grid around its best, then a parabola through
     the three best points."""
@@ -357,13 +406,13 @@ def _tracking_delay(t_meas, q_meas, t_plan, q_plan, max_delay) -> float:
             values[index] = np.nanmean(error ** 2) if np.isfinite(error).any() else np.inf
         return values
 
-    coarse = np.arange(0.0, max_delay + 0.5e-3, 1e-3)
+    coarse = np.arange(min_delay, max_delay + 0.5e-3, 1e-3)
     coarse_costs = costs(coarse)
     if not np.isfinite(coarse_costs).any():
         return math.nan
     centre = coarse[int(np.argmin(coarse_costs))]
     step = 0.05e-3
-    fine = np.clip(np.arange(centre - 1e-3, centre + 1e-3 + step / 2, step), 0.0, max_delay)
+    fine = np.clip(np.arange(centre - 1e-3, centre + 1e-3 + step / 2, step), min_delay, max_delay)
     fine_costs = costs(fine)
     best = int(np.argmin(fine_costs))
     if 0 < best < fine.size - 1 and fine[best - 1] < fine[best] < fine[best + 1]:
@@ -374,28 +423,143 @@ def _tracking_delay(t_meas, q_meas, t_plan, q_plan, max_delay) -> float:
     return float(fine[best])
 
 
-def _overshoot(t_plan, X_plan, t_meas, X_meas, end_time, delay, settings) -> tuple[float, str]:
-    """Largest excursion of the measured tool point past the plan's point at end_time, per axis."""
-    if not np.isfinite(delay):
-        delay = 0.0
+# ---------------------------------------------------------------------------------------------
+# Playback delay: the plan's clock against the wall clock
+@dataclass
+class DelaySteps:
+    """Piecewise constant playback delay: value[i] holds from time[i] (s, wall) to time[i + 1]."""
+    time: np.ndarray
+    value: np.ndarray
+
+    def at(self, t) -> np.ndarray:
+        index = np.searchsorted(self.time, np.asarray(t, dtype=float), side="right") - 1
+        return self.value[np.clip(index, 0, self.value.size - 1)]
+
+
+def delay_steps(drives: DriveStates, joint_times: np.ndarray) -> DelaySteps:
+    """The drive_states' playback_delay as steps, each placed where the pause happened.
+
+    Drive states come less often than joint states, so a change is only known to lie between the
+    last drive state with the old value and the first with the new one. The bridge's clock pauses
+    while the process stalls, which leaves the largest gap in the joint_states stamps in that
+    interval: the new value holds from the first sample after the gap."""
+    t, d = drives.t, drives.playback_delay
+    change = np.flatnonzero(np.diff(d) != 0) + 1
+    times, values = [t[0]], [d[0]]
+    for index in change:
+        before, after = t[index - 1], t[index]
+        inside = joint_times[(joint_times > before) & (joint_times <= after)]
+        grid = np.concatenate(([before], inside, [after]))
+        gaps = np.diff(grid)
+        when = grid[int(np.argmax(gaps)) + 1] if gaps.size and gaps.max() > 0 else after
+        if when <= times[-1]:
+            values[-1] = d[index]   # two changes within one interval: keep the later value
+            continue
+        times.append(when)
+        values.append(d[index])
+    return DelaySteps(np.asarray(times, dtype=float), np.asarray(values, dtype=float))
+
+
+def _snap_to_plan(estimate: float, plan: Plan, period: float) -> float:
+    """The plan's own cycle boundary (a trajectory's start plus whole periods) nearest to a mark
+    mapped onto the plan's clock, if one lies within a quarter period; else the estimate."""
+    if not plan.pieces or not (period > 0):
+        return estimate
+    best, distance = estimate, 0.25 * period
+    for start, end in plan.pieces:
+        count = int(math.floor((end - start) / period + 1e-6))
+        j = min(max(round((estimate - start) / period), 0), count)
+        candidate = start + j * period
+        if abs(candidate - estimate) <= distance:
+            best, distance = candidate, abs(candidate - estimate)
+    return best
+
+
+def _plan_clock_marks(marks: Sequence[CycleMark], steps: DelaySteps, plan: Plan) -> list[CycleMark]:
+    out = []
+    for mark in marks:
+        start = _snap_to_plan(mark.start - float(steps.at(mark.start)), plan, mark.planned_duration)
+        end = _snap_to_plan(mark.end - float(steps.at(mark.end)), plan, mark.planned_duration)
+        if end <= start:
+            end = start + mark.planned_duration
+        out.append(CycleMark(mark.index, start, end, mark.planned_duration))
+    return out
+
+
+def _wall_time(plan_time: float, p_meas: np.ndarray, d_meas: np.ndarray) -> float:
+    """Wall time at which plan_time was played: plan_time + the delay in force when it was."""
+    later = np.flatnonzero(p_meas >= plan_time)
+    return plan_time + (float(d_meas[later[0]]) if later.size else float(d_meas[-1]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Arrival and overshoot at end points
+def _approach(t_plan, X_plan, end_time, settings) -> tuple[np.ndarray, float, float, np.ndarray]:
+    """End point, start of the approach stretch, time the plan leaves again, unit approach direction.
+
+    The direction is that of the plan's motion on arrival: from its last point still a settle
+    tolerance away to the end point (a straight final approach, even if the path curves before)."""
     end = np.array([np.interp(end_time, t_plan, X_plan[:, k]) for k in range(3)])
     distance = np.linalg.norm(X_plan[:, :3] - end, axis=1)
     before = np.flatnonzero((t_plan <= end_time) & (distance > settings.approach_distance))
     after = np.flatnonzero((t_plan > end_time) & (distance > settings.approach_distance))
     begin = t_plan[before[-1]] if before.size else t_plan[0]
     leave = t_plan[after[0]] if after.size else t_plan[-1]
-    start_point = np.array([np.interp(begin, t_plan, X_plan[:, k]) for k in range(3)])
-    approach = end - start_point
-    sign = np.where(np.abs(approach) > 1e-5, np.sign(approach), 0.0)
+    near = np.flatnonzero((t_plan <= end_time) & (t_plan >= begin) & (distance >= settings.settle_tolerance))
+    if not near.size:
+        return end, begin, leave, np.zeros(3)
+    approach = end - X_plan[near[-1], :3]
+    return end, begin, leave, approach / np.linalg.norm(approach)
+
+
+def _overshoot(t_plan, X_plan, t_meas, X_meas, end_time, delay, settings) -> tuple[float, str]:
+    """Largest excursion of the measured tool point past the plan's end point at end_time, along
+    the direction the plan approached it (the distance beyond the plane through the end point
+    normal to that direction), from the start of the approach until the plan has left again."""
+    if not np.isfinite(delay):
+        delay = 0.0
+    end, begin, leave, direction = _approach(t_plan, X_plan, end_time, settings)
     window = (t_meas >= begin) & (t_meas <= leave + delay + 0.02)
-    if not window.any() or not sign.any():
+    if not window.any() or not direction.any():
         return 0.0, ""
-    past = (X_meas[window, :3] - end) * sign      # > 0: beyond the end point on that axis
-    past = np.where(np.isfinite(past), past, -np.inf)
-    per_axis = np.max(past, axis=0)
-    axis = int(np.argmax(per_axis))
-    value = float(per_axis[axis])
-    return (value, "xyz"[axis]) if value > 0 else (0.0, "")
+    past = (X_meas[window, :3] - end) @ direction
+    past = past[np.isfinite(past)]
+    value = float(past.max()) if past.size else 0.0
+    return (value, "xyz"[int(np.argmax(np.abs(direction)))]) if value > 0 else (0.0, "")
+
+
+def _far_end_time(t, X, speed) -> float:
+    """Plan time of the cycle's far end point: where the plan comes to rest (its slowest instant)
+    among the points at least half as far from the cycle's start as the farthest one. (The farthest
+    point itself is not it: a path that rises, crosses and comes down is farthest from its start
+    while still above the place point.)"""
+    distance = np.linalg.norm(X - X[0], axis=1)
+    far = np.flatnonzero(distance >= 0.5 * np.nanmax(distance))
+    slow = np.where(np.isfinite(speed[far]), speed[far], np.inf)
+    return float(t[far[int(np.argmin(slow))]])
+
+
+def _arrival(mark, plan, p_meas, X_meas, far_time, horizon, residual_delay, settings) -> int | None:
+    """Index of the measured sample at which the tool point arrived at the cycle's end point.
+
+    Arrived = within settle_tolerance, for good: the start of the last stay inside the tolerance
+    that begins before the measured departure (the plan leaving the tolerance again, plus the servo
+    lag); an overshoot out of the tolerance and back counts from the re-entry. Searched after the
+    plan's farthest point, before the horizon (the next cycle's end)."""
+    end_point = np.array([np.interp(mark.end, plan.t, plan.X[:, k]) for k in range(3)])
+    search = np.flatnonzero((p_meas > far_time) & (p_meas <= horizon))
+    if not search.size:
+        return None
+    inside = np.linalg.norm(X_meas[search, :3] - end_point, axis=1) <= settings.settle_tolerance
+    entries = np.flatnonzero(inside & ~np.concatenate(([False], inside[:-1])))
+    if not entries.size:
+        return None
+    plan_distance = np.linalg.norm(plan.X[:, :3] - end_point, axis=1)
+    leaving = np.flatnonzero((plan.t > mark.end) & (plan_distance > settings.settle_tolerance))
+    departure = plan.t[leaving[0]] + (residual_delay if np.isfinite(residual_delay) else 0.0) \
+        if leaving.size else math.inf
+    before = entries[p_meas[search[entries]] <= departure]
+    return int(search[before[-1] if before.size else entries[0]])
 
 
 def analyze(run: RunData, model: Par4Model | None = None, dynamics=None,
@@ -431,36 +595,58 @@ def analyze(run: RunData, model: Par4Model | None = None, dynamics=None,
         torques = np.array(dynamics.torques(plan.X, Xd, Xdd).total, dtype=float)
     limits = np.asarray(dynamics.torque_limits, dtype=float)
 
+    # Measured samples on the plan's clock.
+    drives = run.drives
+    if drives is not None and drives.playback_delay is not None:
+        alignment = ALIGN_PLAYBACK
+        steps = delay_steps(drives, measured.t)
+        d_meas = steps.at(measured.t)
+        marks = _plan_clock_marks(run.cycles, steps, plan)
+    else:
+        alignment = ALIGN_CONSTANT
+        d_meas = np.zeros(measured.t.size)
+        marks = list(run.cycles)
+    p_meas = measured.t - d_meas
+
     X_meas = _forward(kinematics, measured.q, "measured")
     speed_meas = np.linalg.norm(_derivative(X_meas[:, :3], measured.t), axis=1)
-    q_plan_at_meas = _interp(measured.t, plan.t, plan.q)
-    X_plan_at_meas = _interp(measured.t, plan.t, plan.X)
+    q_plan_at_meas = _interp(p_meas, plan.t, plan.q)
+    X_plan_at_meas = _interp(p_meas, plan.t, plan.X)
 
-    t0 = run.cycles[0].start
+    t0 = marks[0].start
     reports = []
-    for index, mark in enumerate(run.cycles):
+    for index, mark in enumerate(marks):
         in_plan = (plan.t >= mark.start) & (plan.t <= mark.end)
-        in_meas = (measured.t >= mark.start) & (measured.t <= mark.end)
+        in_meas = (p_meas >= mark.start) & (p_meas <= mark.end)
         if in_plan.sum() < 2 or in_meas.sum() < 2:
             raise AnalysisError(f"cycle {mark.index}: no plan or no measured joints between "
-                                f"{mark.start - t0:.3f} s and {mark.end - t0:.3f} s")
+                                f"{mark.start - t0:.3f} s and {mark.end - t0:.3f} s ({alignment} alignment)")
         joint_error = q_plan_at_meas[in_meas] - measured.q[in_meas]
         tool_error = np.linalg.norm(X_plan_at_meas[in_meas, :3] - X_meas[in_meas, :3], axis=1)
-        delay = _tracking_delay(measured.t[in_meas], measured.q[in_meas], plan.t, plan.q, settings.max_delay)
+        # After the playback delay is taken out what is left is the servos' lag, plus any error in
+        # the published delay: searched both ways (a negative value: measured ahead of the plan).
+        delay = _tracking_delay(p_meas[in_meas], measured.q[in_meas], plan.t, plan.q, settings.max_delay,
+                                -RESIDUAL_LEAD if alignment == ALIGN_PLAYBACK else 0.0)
 
-        # Measured cycle time: from the commanded start to the measured return to the end point,
-        # searched after the plan's farthest point and before the next cycle's measured departure.
-        cycle_plan_X = plan.X[in_plan, :3]
-        start_point = cycle_plan_X[0]
-        far_time = plan.t[in_plan][int(np.nanargmax(np.linalg.norm(cycle_plan_X - start_point, axis=1)))]
-        end_point = np.array([np.interp(mark.end, plan.t, plan.X[:, k]) for k in range(3)])
-        horizon = run.cycles[index + 1].end if index + 1 < len(run.cycles) else math.inf
-        search = (measured.t > far_time) & (measured.t <= horizon)
-        arrived = np.flatnonzero(search & (np.linalg.norm(X_meas[:, :3] - end_point, axis=1)
-                                           <= settings.settle_tolerance))
-        cycle_time = float(measured.t[arrived[0]] - mark.start) if arrived.size else math.nan
+        # Measured cycle time: from the commanded start to the measured arrival at the end point.
+        far_time = _far_end_time(plan.t[in_plan], plan.X[in_plan, :3], speed[in_plan])
+        # Searched until halfway through the next cycle, where the tool point is on its way again.
+        horizon = marks[index + 1].start + 0.5 * marks[index + 1].planned_duration \
+            if index + 1 < len(marks) else math.inf
+        arrived = _arrival(mark, plan, p_meas, X_meas, far_time, horizon, delay, settings)
+        cycle_time = float(p_meas[arrived] - mark.start) if arrived is not None else math.nan
+        wall_start = _wall_time(mark.start, p_meas, d_meas)
+        wall_end = _wall_time(mark.end, p_meas, d_meas)
+        wall_cycle_time = float(measured.t[arrived] - wall_start) if arrived is not None else math.nan
+        delay_added = (wall_end - wall_start) - (mark.end - mark.start) if alignment == ALIGN_PLAYBACK else math.nan
+        if drives is not None:
+            in_drives = (drives.t >= wall_start) & (drives.t <= wall_end)
+            errors = np.abs(drives.following_error[in_drives])
+            max_following = float(np.nanmax(errors)) if np.isfinite(errors).any() else math.nan
+        else:
+            max_following = math.nan
 
-        overshoots = [_overshoot(plan.t, plan.X, measured.t, X_meas, when, delay, settings)
+        overshoots = [_overshoot(plan.t, plan.X, p_meas, X_meas, when, delay, settings)
                       for when in (far_time, mark.end)]
         overshoot, axis = max(overshoots, key=lambda item: item[0])
         peak_torques = np.nanmax(np.abs(torques[in_plan]), axis=0) if np.isfinite(torques[in_plan]).any() \
@@ -473,7 +659,7 @@ def analyze(run: RunData, model: Par4Model | None = None, dynamics=None,
         peak_acc = float(np.nanmax(acceleration[in_plan]))
         reports.append(CycleReport(
             index=mark.index, start=mark.start - t0, planned_cycle_time=mark.planned_duration,
-            cycle_time=cycle_time,
+            cycle_time=cycle_time, wall_cycle_time=wall_cycle_time, playback_delay_added=float(delay_added),
             peak_speed=float(np.nanmax(speed[in_plan])), peak_acceleration=peak_acc,
             peak_acceleration_g=peak_acc / STANDARD_GRAVITY, peak_jerk=float(np.nanmax(jerk_norm[in_plan])),
             peak_speed_measured=float(np.nanmax(speed_meas[in_meas])),
@@ -481,12 +667,15 @@ def analyze(run: RunData, model: Par4Model | None = None, dynamics=None,
             rms_joint_tracking_error=float(np.sqrt(np.nanmean(joint_error ** 2))),
             max_tool_tracking_error=float(np.nanmax(tool_error)),
             rms_tool_tracking_error=float(np.sqrt(np.nanmean(tool_error ** 2))),
-            tracking_delay=delay, overshoot=overshoot, overshoot_axis=axis,
+            tracking_delay=delay, overshoot=overshoot, overshoot_axis=axis, max_following_error=max_following,
             peak_torques=[float(v) for v in peak_torques], torque_limits=[float(v) for v in limits],
             torque_ratio=float(np.nanmax(peak_torques / limits)) if np.isfinite(peak_torques).any() else math.nan,
             peak_measured_torques=[float(v) for v in peak_measured],
             reported_cycle_time=float(reported.get("cycle_time", math.nan))))
-    return AnalysisResult(reports, summarize(reports), run.namespace, plan, measured, X_meas, torques, limits, t0)
+    summary = summarize(reports)
+    summary["alignment"] = alignment
+    return AnalysisResult(reports, summary, run.namespace, plan, measured, X_meas, torques, limits, t0,
+                          alignment, p_meas, d_meas)
 
 
 def summarize(reports: Sequence[CycleReport]) -> dict[str, Any]:
@@ -499,6 +688,7 @@ def summarize(reports: Sequence[CycleReport]) -> dict[str, Any]:
         return float(function(array)) if array.size else math.nan
 
     cycle_times = values("cycle_time")
+    wall_times = values("wall_cycle_time")
     return {
         "cycles": len(reports),
         "planned_cycle_time_mean": finite_or_nan(np.mean, values("planned_cycle_time")),
@@ -506,6 +696,10 @@ def summarize(reports: Sequence[CycleReport]) -> dict[str, Any]:
         "cycle_time_min": finite_or_nan(np.min, cycle_times),
         "cycle_time_max": finite_or_nan(np.max, cycle_times),
         "cycles_not_settled": int(np.sum(~np.isfinite(cycle_times))),
+        "wall_cycle_time_mean": finite_or_nan(np.mean, wall_times),
+        "wall_cycle_time_max": finite_or_nan(np.max, wall_times),
+        "playback_delay_added_mean": finite_or_nan(np.mean, values("playback_delay_added")),
+        "playback_delay_added_total": finite_or_nan(np.sum, values("playback_delay_added")),
         "peak_speed_max": finite_or_nan(np.max, values("peak_speed")),
         "peak_acceleration_max": finite_or_nan(np.max, values("peak_acceleration")),
         "peak_acceleration_g_max": finite_or_nan(np.max, values("peak_acceleration_g")),
@@ -516,8 +710,10 @@ def summarize(reports: Sequence[CycleReport]) -> dict[str, Any]:
         "rms_tool_tracking_error": finite_or_nan(lambda a: np.sqrt(np.mean(a ** 2)), values("rms_tool_tracking_error")),
         "tracking_delay_mean": finite_or_nan(np.mean, values("tracking_delay")),
         "overshoot_max": finite_or_nan(np.max, values("overshoot")),
+        "max_following_error": finite_or_nan(np.max, values("max_following_error")),
         "torque_ratio_max": finite_or_nan(np.max, values("torque_ratio")),
         "torques_within_limits": bool(np.all(values("torque_ratio") <= 1.0)),
+        "alignment": ALIGN_CONSTANT,
     }
 
 
@@ -528,5 +724,6 @@ def analyze_bag(path: str | pathlib.Path, namespace: str | None = None,
     return analyze(load_run(path, namespace, model), model=model, settings=settings)
 
 
-__all__ = ["AnalysisError", "AnalysisResult", "AnalysisSettings", "BagError", "CycleReport", "RunData",
-           "analyze", "analyze_bag", "load_run", "summarize"]
+__all__ = ["ALIGN_CONSTANT", "ALIGN_PLAYBACK", "AnalysisError", "AnalysisResult", "AnalysisSettings", "BagError",
+           "CycleReport", "DelaySteps", "DriveStates", "RunData", "analyze", "analyze_bag", "delay_steps",
+           "load_run", "summarize"]

@@ -17,12 +17,21 @@ from .bag import BagError
 from .config import ConfigError
 
 COLUMNS = (("cycle", "index", "{:d}"), ("planned s", "planned_cycle_time", "{:.4f}"),
-           ("measured s", "cycle_time", "{:.4f}"), ("v m/s", "peak_speed", "{:.2f}"),
+           ("measured s", "cycle_time", "{:.4f}"), ("wall s", "wall_cycle_time", "{:.4f}"),
+           ("+delay ms", "playback_delay_added", "{:.1f}"), ("v m/s", "peak_speed", "{:.2f}"),
            ("a m/s2", "peak_acceleration", "{:.1f}"), ("a G", "peak_acceleration_g", "{:.2f}"),
            ("jerk m/s3", "peak_jerk", "{:.0f}"), ("err mrad", "max_joint_tracking_error", "{:.2f}"),
            ("tool mm", "max_tool_tracking_error", "{:.2f}"), ("delay ms", "tracking_delay", "{:.1f}"),
-           ("oversh mm", "overshoot", "{:.2f}"), ("tau/limit", "torque_ratio", "{:.2f}"))
-SCALE = {"max_joint_tracking_error": 1e3, "max_tool_tracking_error": 1e3, "tracking_delay": 1e3, "overshoot": 1e3}
+           ("oversh mm", "overshoot", "{:.2f}"), ("follow mrad", "max_following_error", "{:.2f}"),
+           ("tau/limit", "torque_ratio", "{:.2f}"))
+SCALE = {"max_joint_tracking_error": 1e3, "max_tool_tracking_error": 1e3, "tracking_delay": 1e3, "overshoot": 1e3,
+         "playback_delay_added": 1e3, "max_following_error": 1e3}
+ALIGNMENT_TEXT = {
+    "playback_delay": "measured samples on the plan's clock with the bridge's playback_delay from drive_states "
+                      "(measured s: plan clock; wall s: with the bridge's pauses)",
+    "constant": "measured and planned compared at the same instant (no playback_delay in the bag; "
+                "wall s = measured s)",
+}
 
 
 def _format(value, pattern: str) -> str:
@@ -33,7 +42,8 @@ def _format(value, pattern: str) -> str:
 
 def report_text(result) -> str:
     widths = [max(len(title), 8) for title, _, _ in COLUMNS]
-    lines = ["  ".join(title.rjust(width) for (title, _, _), width in zip(COLUMNS, widths))]
+    lines = [f"alignment: {result.alignment}: {ALIGNMENT_TEXT.get(result.alignment, '')}"]
+    lines += ["  ".join(title.rjust(width) for (title, _, _), width in zip(COLUMNS, widths))]
     for cycle in result.cycles:
         cells = []
         for (title, key, pattern), width in zip(COLUMNS, widths):
@@ -49,10 +59,20 @@ def report_text(result) -> str:
         f"peak {_format(s['peak_speed_max'], '{:.2f}')} m/s, {_format(s['peak_acceleration_max'], '{:.1f}')} m/s^2 "
         f"({_format(s['peak_acceleration_g_max'], '{:.1f}')} G), tracking max "
         f"{_format(s['max_joint_tracking_error'] * 1e3, '{:.2f}')} mrad / "
-        f"{_format(s['max_tool_tracking_error'] * 1e3, '{:.2f}')} mm, delay "
+        f"{_format(s['max_tool_tracking_error'] * 1e3, '{:.2f}')} mm (rms "
+        f"{_format(s['rms_joint_tracking_error'] * 1e3, '{:.2f}')} mrad / "
+        f"{_format(s['rms_tool_tracking_error'] * 1e3, '{:.2f}')} mm), delay "
         f"{_format(s['tracking_delay_mean'] * 1e3, '{:.1f}')} ms, overshoot max "
         f"{_format(s['overshoot_max'] * 1e3, '{:.2f}')} mm, torque/limit max "
         f"{_format(s['torque_ratio_max'], '{:.2f}')}")
+    if result.alignment == "playback_delay":
+        lines.append(f"wall clock: {_format(s['wall_cycle_time_mean'], '{:.4f}')} s mean per cycle "
+                     f"(max {_format(s['wall_cycle_time_max'], '{:.4f}')}), playback delay added "
+                     f"{_format(s['playback_delay_added_mean'] * 1e3, '{:.1f}')} ms per cycle "
+                     f"({_format(s['playback_delay_added_total'] * 1e3, '{:.1f}')} ms in all), drives' "
+                     f"following error max {_format(s['max_following_error'] * 1e3, '{:.2f}')} mrad")
+    elif math.isfinite(s["max_following_error"]):
+        lines.append(f"drives' following error max {_format(s['max_following_error'] * 1e3, '{:.2f}')} mrad")
     if s["cycles_not_settled"]:
         lines.append(f"warning: {s['cycles_not_settled']} cycles never came within the settle tolerance "
                      "of their end point (measured cycle time n/a)")
@@ -73,7 +93,7 @@ def write_tables(result, out: pathlib.Path, fmt: str) -> pathlib.Path:
     out.mkdir(parents=True, exist_ok=True)
     if fmt == "json":
         path = out / "cycles.json"
-        document = {"namespace": result.namespace, "summary": result.summary,
+        document = {"namespace": result.namespace, "alignment": result.alignment, "summary": result.summary,
                     "cycles": [cycle.row() for cycle in result.cycles]}
         path.write_text(json.dumps(_json_safe(document), indent=2) + "\n", encoding="utf-8")
         return path

@@ -74,7 +74,11 @@ def operate(args, namespace: str) -> dict:
     from par4_msgs.action import RunCycles
     from par4_msgs.msg import CycleSpec, MotionLimits
 
-    rclpy.init(args=[])
+    from rclpy.signals import SignalHandlerOptions
+
+    # Ctrl-C must reach this code as KeyboardInterrupt with the context still alive, so the goal can
+    # be canceled (a jerk-limited stop) before the stack is stopped.
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("par4_sim", namespace=namespace or None)
     try:
         def call(client, request, what):

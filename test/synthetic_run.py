@@ -4,6 +4,14 @@ Written with rosbags' own writer and typestore (not par4_ros.bag), laid out like
 cycle_events, joint_trajectory (one per cycle, points every 2 ms), joint_states at 1 kHz, under a
 namespace. The plan is an analytic closed path with known derivatives; 'measured' is the plan
 delayed by `delay`, optionally with a known bump past the far end point in +x.
+
+With `stalls` the measured copy is played as the CAN bridge plays it when its SYNC loop stalls: at
+each (plan time since t_start, pause) the bridge's clock stops for the pause (no joint_states or
+drive_states then) and the playback delay grows by it, so plan time p plays at wall time p + d;
+drive_states (4 drives, every 20 ms) then publish playback_delay d and each drive's following error
+(commanded on the bridge's clock minus actual), and cycle_events carry the trajectory node's estimate
+of the wall time (the delay known `estimate_lag` s earlier). `delay_field=False` writes drive_states
+of an older DriveState without playback_delay.
 """
 from __future__ import annotations
 
@@ -19,11 +27,15 @@ from rosbags.typesys.msg import get_types_from_msg
 MSG_DIR = pathlib.Path(__file__).resolve().parents[1] / "par4_msgs_spec" / "msg"
 
 
-def typestore():
+def typestore(delay_field=True):
     store = get_typestore(Stores.ROS2_JAZZY)
     types = {}
     for name in ("ErrorCode", "CycleEvent", "CycleMetrics", "DriveState"):
-        types.update(get_types_from_msg((MSG_DIR / f"{name}.msg").read_text(), f"par4_msgs/msg/{name}"))
+        text = (MSG_DIR / f"{name}.msg").read_text()
+        if name == "DriveState" and not delay_field:
+            text = "\n".join(line for line in text.splitlines()
+                             if not line.startswith("float64 playback_delay") and not line.startswith("  "))
+        types.update(get_types_from_msg(text, f"par4_msgs/msg/{name}"))
     store.register(types)
     return store
 
@@ -71,10 +83,14 @@ def _time(store, seconds: float):
 def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0.004, namespace="/par4",
               extra_namespaces=(),
               storage="mcap", t_start=1000.0, gap=0.0, path_shape: SyntheticPath | None = None,
-              topics=("cycle_events", "joint_trajectory", "joint_states")):
+              topics=("cycle_events", "joint_trajectory", "joint_states"), stalls=(), estimate_lag=0.03,
+              delay_field=True):
     """Write the bag; returns a dict of the ground truth the tests compare with."""
     shape = path_shape or SyntheticPath()
-    store = typestore()
+    store = typestore(delay_field)
+    clock = BridgeClock(t_start, stalls)
+    if stalls and "drive_states" not in topics:
+        topics = (*topics, "drive_states")
     T = store.types
     Header = T["std_msgs/msg/Header"]
     Duration = T["builtin_interfaces/msg/Duration"]
@@ -86,7 +102,8 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
         types = {"cycle_events": "par4_msgs/msg/CycleEvent",
                  "joint_trajectory": "trajectory_msgs/msg/JointTrajectory",
                  "reference_pose": "geometry_msgs/msg/PoseStamped",
-                 "joint_states": "sensor_msgs/msg/JointState"}
+                 "joint_states": "sensor_msgs/msg/JointState",
+                 "drive_states": "par4_msgs/msg/DriveState"}
         for ns in (namespace, *extra_namespaces):
             for rel in topics:
                 conns[(ns, rel)] = writer.add_connection(f"{ns}/{rel}", types[rel], typestore=store)
@@ -100,7 +117,8 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
         ErrorCode = T["par4_msgs/msg/ErrorCode"]
         Event = T["par4_msgs/msg/CycleEvent"]
         for index, start in enumerate(starts):
-            for kind, when in ((1, start), (2, start + shape.period)):
+            for kind, planned in ((1, start), (2, start + shape.period)):
+                when = clock.estimated_wall(planned, estimate_lag)
                 add("cycle_events", when, Event(header=Header(stamp=_time(store, when), frame_id=""), event=kind,
                                                 cycle_index=index, planned_duration=shape.period,
                                                 code=ErrorCode(val=1, message="")))
@@ -124,20 +142,83 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
             add("joint_trajectory", start - 0.05, T["trajectory_msgs/msg/JointTrajectory"](
                 header=Header(stamp=_time(store, start), frame_id="par4_base"), joint_names=joint_names,
                 points=points))
-        # Measured: the plan delayed, at 1 kHz from before the first start to after the last end.
-        t_meas = np.arange(starts[0] - 0.05, starts[-1] + shape.period + 0.1, 0.001)
-        X_meas = measured_pose(t_meas, starts, shape, delay, bump, bump_width)
+        # Measured: the plan delayed, at 1 kHz (wall clock) from before the first start to after the
+        # last end, none during the bridge's stalls; p: the plan time played at each sample.
+        t_meas = np.arange(starts[0] - 0.05, starts[-1] + shape.period + 0.1 + clock.total, 0.001)
+        t_meas = t_meas[~clock.stalled(t_meas)]
+        p_meas = clock.plan_time(t_meas)
+        X_meas = measured_pose(p_meas, starts, shape, delay, bump, bump_width)
         q_meas = kinematics.inverse(X_meas).q
         JointState = T["sensor_msgs/msg/JointState"]
         for i, t in enumerate(t_meas):
             add("joint_states", t, JointState(header=Header(stamp=_time(store, t), frame_id=""), name=joint_names,
                                              position=q_meas[i].copy(), velocity=np.zeros(4),
                                              effort=np.zeros(0)))
+        t_drive = np.arange(starts[0] - 0.043, t_meas[-1], 0.020)
+        t_drive = t_drive[~clock.stalled(t_drive)]
+        p_drive = clock.plan_time(t_drive)
+        # Commanded on the bridge's clock minus actual (the servos' lag).
+        following = kinematics.inverse(plan_pose(p_drive, starts, shape)).q - \
+            kinematics.inverse(measured_pose(p_drive, starts, shape, delay, bump, bump_width)).q
+        if "drive_states" in topics:
+            DriveState = T["par4_msgs/msg/DriveState"]
+            for i, t in enumerate(t_drive):
+                for joint, name in enumerate(joint_names):
+                    fields = dict(header=Header(stamp=_time(store, t), frame_id=""), joint_name=name,
+                                  node_id=joint + 1, state=4, state_name="OPERATION_ENABLED", statusword=0x1237,
+                                  mode_of_operation=8, nmt_state="OPERATIONAL", heartbeat_ok=True,
+                                  last_emcy_code=0, last_emcy_text="", position=0.0, velocity=0.0, torque=0.0,
+                                  following_error=float(following[i, joint]))
+                    if delay_field:
+                        fields["playback_delay"] = float(clock.delay(t))
+                    add("drive_states", t, DriveState(**fields))
         messages.sort(key=lambda item: item[0])
         for log_time, key, msg in messages:
             writer.write(conns[key], log_time, store.serialize_cdr(msg, msg.__msgtype__))
     return {"starts": starts, "shape": shape, "delay": delay, "bump": bump, "t_meas": t_meas,
-            "X_meas": X_meas, "q_meas": q_meas}
+            "X_meas": X_meas, "q_meas": q_meas, "p_meas": p_meas, "clock": clock, "t_drive": t_drive,
+            "following_error": following}
+
+
+class BridgeClock:
+    """The bridge's playback: plan time p plays at wall p + d; d grows by each stall's pause, which
+    starts when the plan clock reaches the stall's plan time (given since t_start)."""
+
+    def __init__(self, t_start, stalls):
+        self.plan_at = np.array([t_start + p for p, _ in stalls], dtype=float)
+        self.pause = np.array([pause for _, pause in stalls], dtype=float)
+        before = np.concatenate(([0.0], np.cumsum(self.pause)))
+        self.wall_at = self.plan_at + before[:-1]      # wall time each stall begins
+        self.resume = self.wall_at + self.pause        # and ends
+        self.after = before[1:]                        # delay from each resume on
+        self.total = float(before[-1])
+
+    def delay(self, t):
+        """Delay in force at wall time t (the new value from the resume on)."""
+        index = np.searchsorted(self.resume, np.asarray(t, dtype=float), side="right")
+        return np.concatenate(([0.0], self.after))[index]
+
+    def stalled(self, t):
+        t = np.asarray(t, dtype=float)[..., None]
+        return np.any((t > self.wall_at) & (t < self.resume), axis=-1)
+
+    def plan_time(self, t):
+        return np.asarray(t, dtype=float) - self.delay(t)
+
+    def wall(self, p):
+        """Wall time at which plan time p plays (a stall at exactly p: after it)."""
+        index = np.searchsorted(self.plan_at, np.asarray(p, dtype=float), side="right")
+        return np.asarray(p, dtype=float) + np.concatenate(([0.0], self.after))[index]
+
+    def estimated_wall(self, p, lag):
+        """The trajectory node's stamp for plan time p: p plus the delay it knew `lag` s before."""
+        index = np.searchsorted(self.plan_at, float(p) - lag, side="right")
+        return float(p + np.concatenate(([0.0], self.after))[index])
+
+    def added(self, p_from, p_to):
+        """Pause added while plan times in [p_from, p_to) played."""
+        inside = (self.plan_at >= p_from) & (self.plan_at < p_to)
+        return float(self.pause[inside].sum())
 
 
 def plan_pose(t, starts, shape):

@@ -226,3 +226,136 @@ def test_errors_are_bag_errors_for_unreadable_input(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(BagError, match="metadata.yaml"):
         analyze_bag(tmp_path / "empty")
+
+
+# ---------------------------------------------------------------------------------------------
+# Runs played late by the bridge (its clock pauses at stalls; drive_states publish playback_delay)
+LAG = 0.003
+# (plan time since the first start, pause) of each stall: delays of tens of ms per cycle, one stall
+# 19.5 ms before cycle 1's start (the node's estimate, 30 ms old, misses it). Half a millisecond off
+# the 1 kHz grid of joint_states, so that no sample falls on a resume instant (which side it is on
+# would be rounding).
+STALLS = ((0.0505, 0.006), (0.1305, 0.030), (0.2105, 0.054), (0.3805, 0.012), (0.6205, 0.012),
+          (0.7005, 0.040), (0.9005, 0.008), (1.1005, 0.064))
+
+
+@pytest.fixture(scope="module")
+def stalled(tmp_path_factory, kinematics):
+    path = tmp_path_factory.mktemp("runs") / "stalled_run"
+    truth = write_run(path, kinematics, cycles=3, delay=LAG, stalls=STALLS)
+    return path, truth, analyze_bag(path)
+
+
+def _truth_per_cycle(truth, kinematics):
+    """Tracking errors, plan- and wall-clock cycle times and added delay from the ground truth."""
+    starts, shape, clock = truth["starts"], truth["shape"], truth["clock"]
+    t, p, X = truth["t_meas"], truth["p_meas"], truth["X_meas"]
+    tolerance = AnalysisSettings().settle_tolerance
+    out = []
+    for start in starts:
+        end = start + shape.period
+        inside = (p >= start) & (p <= end)
+        q_plan = kinematics.inverse(plan_pose(p[inside], starts, shape)).q
+        joint_error = q_plan - truth["q_meas"][inside]
+        tool_error = np.linalg.norm(plan_pose(p[inside], starts, shape)[:, :3] - X[inside, :3], axis=1)
+        end_point = plan_pose([end], starts, shape)[0, :3]
+        arrived = np.flatnonzero((p > start + shape.period / 2)
+                                 & (np.linalg.norm(X[:, :3] - end_point, axis=1) <= tolerance))[0]
+        wall_start, wall_end = float(clock.wall(start)), float(clock.wall(end))
+        drives = (truth["t_drive"] >= wall_start) & (truth["t_drive"] <= wall_end)
+        out.append({"joint_max": np.abs(joint_error).max(), "joint_rms": np.sqrt(np.mean(joint_error ** 2)),
+                    "tool_max": tool_error.max(), "tool_rms": np.sqrt(np.mean(tool_error ** 2)),
+                    "cycle_time": p[arrived] - start, "wall_cycle_time": t[arrived] - wall_start,
+                    "added": clock.added(start, end),
+                    "following": np.abs(truth["following_error"][drives]).max()})
+    return out
+
+
+def test_playback_delay_steps_are_placed_at_the_stalls(stalled):
+    from par4_ros.analysis import delay_steps, load_run
+
+    path, truth, _ = stalled
+    run = load_run(path)
+    steps = delay_steps(run.drives, run.measured.t)
+    clock, t = truth["clock"], truth["t_meas"]
+    first_after = [t[np.searchsorted(t, resume - 1e-9)] for resume in clock.resume]
+    assert steps.time[1:] == pytest.approx(first_after, abs=1e-7)
+    assert steps.value[1:] == pytest.approx(clock.after, abs=1e-12)
+    assert steps.at(run.measured.t) == pytest.approx(clock.delay(run.measured.t), abs=1e-12)
+
+
+def test_stalled_run_recovers_the_true_tracking_error_and_cycle_times(stalled, kinematics):
+    _, truth, result = stalled
+    assert result.alignment == "playback_delay" and result.summary["alignment"] == "playback_delay"
+    assert [c.index for c in result.cycles] == [0, 1, 2]
+    expected = _truth_per_cycle(truth, kinematics)
+    for cycle, true in zip(result.cycles, expected, strict=True):
+        assert cycle.max_joint_tracking_error == pytest.approx(true["joint_max"], rel=1e-2)
+        assert cycle.rms_joint_tracking_error == pytest.approx(true["joint_rms"], rel=1e-2)
+        assert cycle.max_tool_tracking_error == pytest.approx(true["tool_max"], rel=1e-2)
+        assert cycle.rms_tool_tracking_error == pytest.approx(true["tool_rms"], rel=1e-2)
+        assert cycle.tracking_delay == pytest.approx(LAG, abs=2e-4)   # the servos' lag, nothing else
+        # Plan clock: what the robot did; wall clock: the same plus the bridge's pauses.
+        assert cycle.cycle_time == pytest.approx(true["cycle_time"], abs=1e-6)
+        assert cycle.cycle_time <= cycle.planned_cycle_time + LAG + 1e-6
+        assert cycle.wall_cycle_time == pytest.approx(true["wall_cycle_time"], abs=1e-6)
+        assert cycle.playback_delay_added == pytest.approx(true["added"], abs=1e-9)
+        assert cycle.max_following_error == pytest.approx(true["following"], rel=1e-9)
+        assert cycle.overshoot < 1e-6
+    assert result.summary["playback_delay_added_total"] == pytest.approx(sum(p for _, p in STALLS))
+    assert result.summary["wall_cycle_time_mean"] > result.summary["cycle_time_mean"] + 0.05
+
+
+def test_cycle_starts_snap_to_the_plan_despite_a_stale_estimate(stalled):
+    _, truth, result = stalled
+    # Cycle 1's start event was stamped without the stall just before it: mapped back with the
+    # delay in force it is 12 ms early on the plan's clock; the plan's boundary corrects it.
+    from par4_ros.analysis import delay_steps, load_run
+
+    run = load_run(stalled[0])
+    steps = delay_steps(run.drives, run.measured.t)
+    mapped = run.cycles[1].start - float(steps.at(run.cycles[1].start))
+    assert mapped == pytest.approx(truth["starts"][1] - 0.012, abs=1e-6)
+    assert [c.start for c in result.cycles] == pytest.approx(np.array(truth["starts"]) - truth["starts"][0],
+                                                              abs=1e-9)
+
+
+def test_stalled_run_compared_on_one_clock_shows_the_artefact(stalled, kinematics):
+    """Without the playback delay (as the analysis did before) the pauses look like tracking errors."""
+    from par4_ros.analysis import analyze, load_run
+
+    path, truth, aligned = stalled
+    run = load_run(path)
+    run.drives = None
+    naive = analyze(run)
+    assert naive.alignment == "constant"
+    true = _truth_per_cycle(truth, kinematics)
+    assert max(c.max_tool_tracking_error for c in naive.cycles) > 10 * max(t["tool_max"] for t in true)
+    assert all(np.isnan(c.playback_delay_added) and np.isnan(c.max_following_error) for c in naive.cycles)
+
+
+def test_drive_states_without_playback_delay_keep_the_constant_alignment(tmp_path, run, kinematics):
+    _, _, reference = run
+    write_run(tmp_path / "old", kinematics, cycles=3, delay=DELAY, bump=BUMP, delay_field=False,
+              topics=("cycle_events", "joint_trajectory", "joint_states", "drive_states"))
+    result = analyze_bag(tmp_path / "old")
+    assert result.alignment == "constant"
+    for ours, theirs in zip(result.cycles, reference.cycles, strict=True):
+        assert ours.cycle_time == pytest.approx(theirs.cycle_time)
+        assert ours.wall_cycle_time == pytest.approx(ours.cycle_time)
+        assert ours.max_tool_tracking_error == pytest.approx(theirs.max_tool_tracking_error)
+        assert ours.max_following_error > 0 and np.isnan(theirs.max_following_error)
+
+
+def test_cli_reports_the_alignment_and_both_clocks(stalled, tmp_path, capsys):
+    path, _, result = stalled
+    assert analyze_main([str(path), "--out", str(tmp_path), "--format", "json"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("alignment: playback_delay")
+    assert f"playback delay added {result.summary['playback_delay_added_mean'] * 1e3:.1f} ms per cycle" in printed
+    document = json.loads((tmp_path / "cycles.json").read_text())
+    assert document["alignment"] == "playback_delay"
+    assert [c["wall_cycle_time"] for c in document["cycles"]] == pytest.approx(
+        [c.wall_cycle_time for c in result.cycles])
+    png = tmp_path / "playback_delay.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

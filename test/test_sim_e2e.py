@@ -1,0 +1,128 @@
+"""The whole simulated Par4 end to end: the README's main command as separate processes.
+
+par4_sim starts kinematics, trajectory, can_bridge (simulated drives) and cycle_recorder (the same
+executables `ros2 run` starts), runs Adept cycles through the run_cycles action, stops everything and
+analyses the bag. These tests check what a user would: every process came up and ended cleanly, the
+cycles ran, the bag holds every topic with plausible counts, and the analysis agrees with the plan.
+"""
+import math
+import os
+import pathlib
+import subprocess
+import time
+
+import pytest
+
+from par4_ros.bag.reader import BagReader
+from par4_ros.processes import executable_path
+
+TOPICS = ("joint_states", "joint_trajectory", "reference_pose", "tcp_pose", "drive_states", "cycle_events",
+          "cycle_metrics")
+
+
+def run_sim(out: pathlib.Path, cycles: int, namespace: str = "", extra=(), env=None):
+    command = executable_path("par4_sim") + ["--cycles", str(cycles), "--out", str(out)] + list(extra)
+    if namespace:
+        command += ["--namespace", namespace]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env or dict(os.environ), start_new_session=True)
+
+
+def finish(process, timeout=150.0):
+    try:
+        output, _ = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, 9)
+        output, _ = process.communicate()
+        pytest.fail(f"par4_sim did not finish in {timeout} s:\n{output}")
+    return process.returncode, output
+
+
+def bag_messages(bag: pathlib.Path):
+    with BagReader(bag) as reader:
+        return reader.read()
+
+
+def topic(messages, namespace, name):
+    return messages.get(f"/{namespace}/{name}" if namespace else f"/{name}", [])
+
+
+def check_run(out: pathlib.Path, output: str, code: int, cycles: int, namespace: str = ""):
+    assert code == 0, output
+    assert "result: SUCCESS" in output, output
+    assert "ended uncleanly" not in output, output
+    messages = bag_messages(out / "bag")
+    for name in TOPICS:
+        assert topic(messages, namespace, name), f"{name} missing from the bag: {sorted(messages)}"
+    other = [name for name in messages if namespace and not name.startswith(f"/{namespace}/")
+             and name != "/diagnostics"]
+    assert not other, f"topics of another stack in this bag: {other}"
+    events = [m.message for m in topic(messages, namespace, "cycle_events")]
+    kinds = [e.event for e in events]
+    assert kinds.count(1) == cycles and kinds.count(2) == cycles, kinds  # CYCLE_START, CYCLE_END
+    assert kinds[0] == 0 and kinds[-1] == 3, kinds                       # RUN_START ... RUN_END
+    metrics = [m.message for m in topic(messages, namespace, "cycle_metrics")]
+    assert [m.cycle_index for m in metrics] == list(range(cycles))
+    joint_states = topic(messages, namespace, "joint_states")
+    stamps = [m.message.header.stamp.sec + m.message.header.stamp.nanosec * 1e-9 for m in joint_states]
+    span = stamps[-1] - stamps[0]
+    planned = metrics[0].planned_cycle_time
+    assert span > cycles * planned
+    # The bridge publishes joint_states at its configured rate (200 Hz); allow for start-up and stalls.
+    assert 0.5 * 200 * span < len(joint_states) < 1.1 * 200 * span + 10
+    # Every pose the kinematics node published came from a joint state of this stack.
+    assert 0 < len(topic(messages, namespace, "tcp_pose")) <= len(joint_states)
+    return metrics
+
+
+def test_main_command_runs_cycles_records_and_analyses(tmp_path):
+    cycles = 3
+    process = run_sim(tmp_path / "run", cycles)
+    code, output = finish(process)
+    metrics = check_run(tmp_path / "run", output, code, cycles)
+    planned = metrics[0].planned_cycle_time
+    assert 0.25 < planned < 0.35, planned  # the paper's fast limits: 0.28 s measured on the prototype
+    # The analysis of the bag finds the same cycles, and times that match the plan.
+    csv = (tmp_path / "run" / "analysis" / "cycles.csv").read_text().splitlines()
+    header, rows = csv[0].split(","), [line.split(",") for line in csv[1:]]
+    assert len(rows) == cycles
+    column = {name: k for k, name in enumerate(header)}
+    for row in rows:
+        assert math.isclose(float(row[column["planned_cycle_time"]]), planned, rel_tol=1e-6)
+    for name in ("x_t.png", "z_t.png", "torques.png", "path_xz.png"):
+        assert (tmp_path / "run" / "analysis" / name).stat().st_size > 10_000
+    for metric in metrics:
+        assert metric.max_tracking_error < 0.05  # the path tolerance held (else the run would abort)
+
+
+def test_two_stacks_in_two_namespaces_do_not_cross_talk(tmp_path):
+    env = dict(os.environ)
+    # Slower limits: eight processes share two cores here; the test is about names, not speed.
+    slow = ["--speed", "1.0", "--acceleration", "20"]
+    first = run_sim(tmp_path / "r1", 1, "r1", slow, env)
+    second = run_sim(tmp_path / "r2", 2, "r2", slow, env)
+    code_1, output_1 = finish(first, 240.0)
+    code_2, output_2 = finish(second, 240.0)
+    check_run(tmp_path / "r1", output_1, code_1, 1, "r1")
+    check_run(tmp_path / "r2", output_2, code_2, 2, "r2")
+
+
+def test_interrupting_the_main_command_stops_every_process(tmp_path):
+    process = run_sim(tmp_path / "run", 50)
+    deadline = time.monotonic() + 60.0
+    log_dir = tmp_path / "run" / "logs"
+    # Interrupt once the cycles run (the trajectory node has sent a trajectory to the bridge).
+    while time.monotonic() < deadline:
+        log = log_dir / "can_bridge.log"
+        if log.exists() and "enable: all drives OPERATION_ENABLED" in log.read_text(errors="replace"):
+            break
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(process.pid, 2)  # Ctrl-C reaches the whole foreground process group
+    code, output = finish(process, 60.0)
+    assert "interrupted" in output, output
+    assert "ended uncleanly" not in output, output
+    leftovers = subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True, text=True).stdout.split()
+    assert not [pid for pid in leftovers if int(pid) != os.getpid()], leftovers
+    with BagReader(tmp_path / "run" / "bag") as reader:  # the recorder closed its bag on the way out
+        assert reader.read(["/joint_states"])["/joint_states"]
