@@ -182,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
             if not process.running():
                 print(f"--- {process.name} exited early:\n{process.tail()}", file=sys.stderr)
     finally:
+        if outcome is not None:
+            time.sleep(1.0)  # let the recorder receive the run's last events and metrics before it stops
         exits = stop_stack(processes)
         unclean = {name: code for name, code in exits.items() if code not in (0, None)}
         if unclean:

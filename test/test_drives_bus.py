@@ -322,6 +322,38 @@ def test_following_error_quick_stop():
         assert_recovers(master, sims)
 
 
+def test_late_receive_thread_pairs_each_tpdo_with_the_sync_it_answers():
+    # The receive thread gets to every frame 8 ms (4 SYNC periods) after it arrived, as when it waits
+    # for the GIL. Each TPDO must still be compared with the target of the SYNC it answers: paired with
+    # the tick current when it is processed, a fast move shows 4 periods of travel (~0.09 rad here) as
+    # following error and quick-stops drives that track well.
+    with bridge(enable=True) as (master, sims):
+        receive = master.bus.recv
+
+        def late_recv(timeout=None):
+            message = receive(timeout)
+            if message is not None:
+                time.sleep(max(0.0, message.timestamp + 0.008 - time.time()))
+            return message
+
+        master.bus.recv = late_recv
+        q0 = master.commanded.copy()
+        t, p, v, a = quintic_move(q0, [0.6, -0.6, 0.6, -0.6], 0.1)
+        start = time.monotonic() + 0.03
+        code, message = master.submit_trajectory(t, p, v, a, start_time=start)
+        assert code == Code.SUCCESS, message
+        worst = 0.0
+        while time.monotonic() < start + 0.2 and not master.faults:
+            with master.lock:
+                worst = max(worst, max(abs(d.following_error) for d in master.drives))
+            time.sleep(0.001)
+        assert not master.faults, master.faults
+        assert wait_until(lambda: np.allclose([sim_position(d) for d in sims.drives.values()], p[-1], atol=1e-3), 2.0)
+        assert not master.faults and enabled_states(master)
+        assert worst < 0.02, worst  # the real tracking error of these drives on this move is a few mrad
+        master.bus.recv = receive
+
+
 def test_failed_send_quick_stop_and_recovery():
     with bridge(enable=True) as (master, sims):
         recorder = RpdoRecorder(master)

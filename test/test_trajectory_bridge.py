@@ -53,7 +53,8 @@ def test_cycles_on_the_simulated_drives(executor):
             # the bridge pauses its trajectory clock for missed SYNC periods and falls behind the plan.
             # The node then aborts with a path-tolerance stop, which is its job; the timing check needs
             # a bridge that keeps real time.
-            assert result.code.val in (ErrorCode.SUCCESS, ErrorCode.PATH_TOLERANCE_VIOLATED)
+            assert result.code.val in (ErrorCode.SUCCESS, ErrorCode.PATH_TOLERANCE_VIOLATED), \
+                (result.code.message, list(bridge.master.fault_log))
             pytest.skip(f"bridge missed {missed} of {ticks + missed} SYNC periods: machine too loaded")
         assert result.code.val == ErrorCode.SUCCESS, result.code.message
         assert len(result.cycle_times) == 2

@@ -404,3 +404,18 @@ def test_out_of_range_parameters_at_start_stop_the_node_with_a_message(ros):
     with pytest.raises(SystemExit) as error:
         TrajectoryNode(namespace="bad_start", parameter_overrides=[Parameter("cycle.clearance_height", value=0.2)])
     assert "clearance_height" in str(error.value)
+
+
+def test_following_errors_mark_stale_joints_and_need_all_four_reported(ros):
+    # The path error comes from the bridge's following errors: a joint whose drive_states are late is
+    # left out (NaN) instead of replacing all four with joint_states against the plan.
+    node = TrajectoryNode(namespace="following_ages")
+    try:
+        assert node._following_errors(10.0, max_age=0.5) is None  # noqa: SLF001 (no drive_states yet)
+        node._following = {0: (9.9, 0.001), 1: (9.8, -0.002), 2: (9.7, 0.003)}  # noqa: SLF001
+        assert node._following_errors(10.0, max_age=0.5) is None  # noqa: SLF001 (joint_3 never reported)
+        node._following[3] = (9.4, 0.2)  # noqa: SLF001 (0.6 s old)
+        errors = node._following_errors(10.0, max_age=0.5)  # noqa: SLF001
+        assert errors[:3].tolist() == [0.001, -0.002, 0.003] and math.isnan(errors[3])
+    finally:
+        node.destroy_node()

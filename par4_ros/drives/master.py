@@ -15,6 +15,8 @@ Timing semantics (what the drives see):
   planned setpoint: the drives see the planned sequence, late, never a jump. Tick-to-tick steps stay
   within max_step_per_period in any case (the last line of defence below).
 - Every setpoint is clipped to the joint limits and step-limited before it is sent; clipping counts.
+- A TPDO is paired with the SYNC it answers (by its receive timestamp), not with the tick current when
+  the receive thread gets to it, so its following error compares the position with the right target.
 Safety: stale TPDOs for tpdo_stale_periods, heartbeat loss, EMCY, a drive in FAULT, following error
 above the limit, a failed send -> quick stop of all drives in the same tick (or the next, if the send
 failed), latched causes, recovery with reset_fault() and enable(). Drives are only enabled by enable().
@@ -175,7 +177,8 @@ class DriveStatus:
     velocity: float = math.nan
     torque: float = math.nan
     position_counts: Optional[int] = None
-    tpdo_tick: int = -1        # SYNC counter when the latest TPDO1 arrived
+    tpdo_tick: int = -1        # the SYNC (tick) the latest TPDO1 answers
+    tpdo_received_tick: int = -1  # the tick when the receive thread took it (silence is judged on this)
     tpdo_count: int = 0
     last_emcy_code: int = 0
     last_emcy_text: str = ""
@@ -238,6 +241,13 @@ class DriveMaster:
         self.network: Optional[canopen.Network] = None
         self.drives = [DriveStatus(node_id, name) for node_id, name in zip(config.node_ids, self.joint_names)]
         self._by_node = {d.node_id: d for d in self.drives}
+        self._index = {d.node_id: k for k, d in enumerate(self.drives)}
+        # Per joint (direction, zero offset, counts per rad, arm N.m per per-mille) as plain floats: the
+        # receive thread converts 8 TPDOs per SYNC period, numpy scalars would cost more than the frame.
+        self._rx_scale = [(float(scaling.direction[k]), float(scaling.zero_offset[k]),
+                           float(scaling.counts_per_radian[k]),
+                           float(scaling.gear_ratio[k] * scaling.rated_torque[k]) / 1000.0)
+                          for k in range(len(self.drives))]
         self._sdo: dict[int, canopen.sdo.SdoClient] = {}
         self.lock = threading.RLock()
         self.player = TrajectoryPlayer()
@@ -256,6 +266,9 @@ class DriveMaster:
         self.commanded_velocity = np.zeros(n)
         self.commanded_torque = np.zeros(n)
         self._targets = collections.deque(maxlen=8)  # (tick, targets rad or None) for following errors
+        # (wall-clock time just before the SYNC went out, tick): a TPDO is the answer to the newest SYNC
+        # sent before its receive timestamp, however late the receive thread gets to it.
+        self._sync_stamps: collections.deque = collections.deque(maxlen=64)
         self._last_sent_counts: Optional[np.ndarray] = None
         self._playing: Optional[JointTrajectory] = None
         self._enabled_all = False
@@ -303,7 +316,7 @@ class DriveMaster:
             for drive in self.drives:
                 drive.booted = drive.configured = False
                 drive.last_heartbeat = None
-                drive.tpdo_tick = -1
+                drive.tpdo_tick = drive.tpdo_received_tick = -1
         try:
             self._send(0x000, bytes([0x82, 0]))  # reset communication, all nodes
         except can.CanError as error:
@@ -491,8 +504,9 @@ class DriveMaster:
         start_time (None or past: now). Returns (Code, message); nothing is queued unless SUCCESS."""
         now = self.clock()
         received = now if received_time is None else received_time
+        stamp = start_time
         if start_time is not None:
-            start_time = self.player.stream_start_time(start_time, now)
+            start_time = self.player.stream_start_time(start_time, now)  # provisional, see below
         try:
             late = start_time is not None and start_time < now
             trajectory = JointTrajectory(times, positions, velocities, accelerations,
@@ -509,9 +523,13 @@ class DriveMaster:
                 _, qd, qdd = trajectory.evaluate(trajectory.times)
                 trajectory.torques = self.trajectory_torque_model(trajectory.times, trajectory.positions, qd, qdd)
             with self.lock:
-                if start_time is not None and not late and trajectory.start_time < self.clock():
-                    # Checking took so long that the start has passed: start now, counted as late.
-                    trajectory.start_time, late = self.clock(), True
+                if stamp is not None:
+                    # Where the stream plays it now: the SYNC loop may have paused the trajectory clock
+                    # (missed periods) while the trajectory was being checked; it shifts under this lock.
+                    now = self.clock()
+                    start_time = self.player.stream_start_time(stamp, now)
+                    late = start_time < now
+                    trajectory.start_time, trajectory.late = (now if late else start_time), late
                 if self.mode != Mode.ENABLED or not self._enabled_all:
                     raise TrajectoryError(Code.DRIVE_FAULT, "drives not enabled" + (
                         " (fault: " + "; ".join(self.faults) + ")" if self.faults else ""))
@@ -606,22 +624,23 @@ class DriveMaster:
             if len(data) != TPDO1_FORMAT.size:
                 return self._malformed()
             statusword, position, torque = TPDO1_FORMAT.unpack(data)
-            k = self.drives.index(drive)
-            s = self.scaling
+            direction, zero, counts_per_rad, torque_scale = self._rx_scale[self._index[node_id]]
+            state = cia402.decode_statusword(statusword)
             with self.lock:
-                drive.statusword, drive.state = statusword, cia402.decode_statusword(statusword)
+                drive.statusword, drive.state = statusword, state
                 drive.position_counts = position
-                drive.position = self._to_position(k, position)
-                drive.torque = float(s.direction[k] * torque * s.gear_ratio[k] * s.rated_torque[k] / 1000.0)
-                drive.tpdo_tick = self._tick
+                drive.position = direction * (position - zero) / counts_per_rad
+                drive.torque = direction * torque * torque_scale
+                drive.tpdo_tick = self._answered_tick(message.timestamp)
+                drive.tpdo_received_tick = self._tick
                 drive.tpdo_count += 1
         elif function == 0x280:
             if len(data) != TPDO2_FORMAT.size:
                 return self._malformed()
-            k = self.drives.index(drive)
+            direction, _, counts_per_rad, _ = self._rx_scale[self._index[node_id]]
             velocity, = TPDO2_FORMAT.unpack(data)
             with self.lock:
-                drive.velocity = float(self.scaling.direction[k] * velocity / self.scaling.counts_per_radian[k])
+                drive.velocity = direction * velocity / counts_per_rad
         elif function == 0x700:
             if len(data) != 1 or data[0] not in NMT_STATES:
                 return self._malformed()
@@ -652,13 +671,28 @@ class DriveMaster:
             with self.lock:
                 self.stats.unknown_frames += 1
 
+    def _answered_tick(self, timestamp: float) -> int:
+        """The SYNC (tick) a TPDO received at `timestamp` answers (caller holds the lock).
+
+        The receive thread may get to a frame periods after it arrived (GIL, scheduling): labelling it
+        with the tick current at processing time would pair the measured position with a later target,
+        a following error of speed x periods that is not there. Interfaces whose timestamps are not
+        on the wall clock (hardware time bases) fall back to the current tick."""
+        stamps = self._sync_stamps
+        if not stamps or not timestamp or not stamps[0][0] - 1.0 <= timestamp <= time.time() + 0.1:
+            return self._tick
+        for sent, tick in reversed(stamps):
+            if sent <= timestamp:
+                return tick
+        return stamps[0][1] - 1
+
     def _malformed(self) -> None:
         with self.lock:
             self.stats.malformed_frames += 1
 
     def _to_position(self, k: int, counts: int) -> float:
-        s = self.scaling
-        return float(s.direction[k] * (counts - s.zero_offset[k]) / s.counts_per_radian[k])
+        direction, zero, counts_per_rad, _ = self._rx_scale[k]
+        return direction * (counts - zero) / counts_per_rad
 
     def _latch(self, cause: str) -> None:
         # Caller holds the lock.
@@ -722,16 +756,17 @@ class DriveMaster:
             if late >= period:
                 # This process did not run for a while (a stall of the whole interpreter, drives
                 # simulated here included): drives get fresh time to answer from now on.
+                skipped = int(late // period)
                 with self.lock:
                     self._resume_tick, self._resume_time = self._tick + 1, now
+                    # The trajectory clock pauses for the missed periods: the drives get the planned
+                    # setpoint sequence, late, instead of a catch-up jump. Under the lock, so a
+                    # trajectory being submitted joins the stream on the same (shifted) clock.
+                    self.player.shift(skipped * period)
                 self.stats.stalls.append(late)
-                skipped = int(late // period)
                 self.stats.missed_periods += skipped
                 k += skipped
                 late -= skipped * period
-                # The trajectory clock pauses for the missed periods: the drives get the planned
-                # setpoint sequence, late, instead of a catch-up jump.
-                self.player.shift(skipped * period)
                 self.stats.playback_delay += skipped * period
             self.stats.lateness.append(late)
             try:
@@ -746,6 +781,7 @@ class DriveMaster:
         with self.lock:
             self._tick += 1  # before the SYNC goes out: TPDOs answering it carry this tick
             self.stats.ticks += 1
+            self._sync_stamps.append((time.time(), self._tick))
             # Safety first, on what answered the previous SYNCs (before this SYNC's answers arrive).
             for cause in self._present_causes(self.clock()):
                 self._latch(cause)
@@ -798,10 +834,13 @@ class DriveMaster:
             name = f"drive {drive.node_id} ({drive.joint_name})"
             if check_silence:
                 # A reset asks strictly: the grace after a stall of this process does not count.
-                silent_ticks = self._tick - max(drive.tpdo_tick, 0 if for_reset else self._resume_tick)
-                if drive.tpdo_tick >= 0 and silent_ticks > self.config.tpdo_stale_periods:
+                # Silence as the receive thread sees it: a drive that answers every SYNC is not silent
+                # because this thread reads its frames late (the backlog rule above covers the lag).
+                received = drive.tpdo_received_tick
+                silent_ticks = self._tick - max(received, 0 if for_reset else self._resume_tick)
+                if received >= 0 and silent_ticks > self.config.tpdo_stale_periods:
                     causes.append(f"{name}: no TPDO for more than {self.config.tpdo_stale_periods} SYNC periods")
-                elif drive.tpdo_tick < 0 and self._tick > self.config.tpdo_stale_periods + 2:
+                elif received < 0 and self._tick > self.config.tpdo_stale_periods + 2:
                     causes.append(f"{name}: no TPDO since start")
                 if not self._heartbeat_alive(drive, now, strict=for_reset):
                     causes.append(f"{name}: heartbeat lost (none for {self.config.heartbeat_timeout} s)")
@@ -820,7 +859,8 @@ class DriveMaster:
         over = getattr(self, "_following_over", None) or [0] * len(self.drives)
         for k, drive in enumerate(self.drives):
             # As a drive's following error time out (0x6066): the error must persist for
-            # following_error_periods SYNC periods, so one misaligned sample after a stall is no fault.
+            # following_error_periods TPDO samples in a row (each paired with the target of the SYNC it
+            # answers, see _answered_tick).
             persistent = over[k] >= self.config.following_error_periods
             if abs(drive.following_error) > self.config.following_error_limit and (persistent or for_reset):
                 causes.append(f"drive {drive.node_id} ({drive.joint_name}): following error "
@@ -879,8 +919,14 @@ class DriveMaster:
         self._measure_following_errors(actual)
         if self.mode == Mode.ENABLED and self._enabled_all:
             trajectory = self.player.active_at(when)
+            middle = None  # the trajectory half a period earlier (for the torque feed-forward)
             if trajectory is not None:
-                q, qd, qdd = trajectory.evaluate(when - trajectory.start_time)
+                t = when - trajectory.start_time
+                if trajectory.torques is None and self.torque_model is not None:
+                    p, v, a = trajectory.evaluate(np.array([t, t - 0.5 * self.config.sync_period]))
+                    (q, qd, qdd), middle = (p[0], v[0], a[0]), (p[1], v[1], a[1])
+                else:
+                    q, qd, qdd = trajectory.evaluate(t)
             else:
                 q, qd, qdd = self.commanded.copy(), np.zeros(n), np.zeros(n)
             q = np.where(np.isfinite(q), q, actual)
@@ -891,8 +937,8 @@ class DriveMaster:
                 torques = precomputed
             elif self.torque_model is not None:
                 # The drive applies the offset over the period that ends at `when`: take its middle.
-                if trajectory is not None:
-                    qm, qdm, qddm = trajectory.evaluate(when - 0.5 * self.config.sync_period - trajectory.start_time)
+                if middle is not None:
+                    qm, qdm, qddm = middle
                 else:
                     qm, qdm, qddm = q, qd, qdd
                 torques = np.asarray(self.torque_model(qm, qdm, qddm), dtype=float)
@@ -943,8 +989,6 @@ class DriveMaster:
             drive.following_error = float(reference[k] - actual[k])
             if drive.tpdo_tick == self._following_sample[k]:
                 continue  # no new TPDO from this drive: the same sample must not count twice
-            if drive.tpdo_tick < self._resume_tick + 2:
-                continue  # answers to SYNCs around a stall pair with an uncertain target: not judged
             self._following_sample[k] = drive.tpdo_tick
             exceeded = abs(drive.following_error) > self.config.following_error_limit
             self._following_over[k] = self._following_over[k] + 1 if exceeded else 0

@@ -590,16 +590,17 @@ class TrajectoryNode(Node):
             self._delay.add(stamp if stamp > 0 else now, names.index(msg.joint_name), commanded)
 
     def _following_errors(self, now: float, max_age: float = 0.1) -> np.ndarray | None:
-        """The drives' following errors (commanded on the bridge's clock minus actual), if all are fresh.
+        """The drives' following errors (commanded on the bridge's clock minus actual), NaN where one is
+        older than max_age; None if the bridge has not reported all four (it publishes no drive_states).
 
         The bridge plays the trajectory on its own clock, as a trajectory controller does, so this is the
         path error FollowJointTrajectory checks; comparing joint_states with the plan instead would count
         the bridge's playback delay (paused for missed SYNC periods) as error.
         """
         entries = [self._following.get(k) for k in range(4)]
-        if any(entry is None or now - entry[0] > max_age for entry in entries):
+        if any(entry is None for entry in entries):
             return None
-        return np.array([entry[1] for entry in entries])
+        return np.array([entry[1] if now - entry[0] <= max_age else math.nan for entry in entries])
 
     def _drive_problem(self) -> str:
         """Why the drives cannot move now ('' if they can or if no drive states are published)."""
@@ -843,12 +844,15 @@ class TrajectoryNode(Node):
         recorded_t: list[np.ndarray] = []
         recorded_q: list[np.ndarray] = []
         recorded_plan_t: list[np.ndarray] = []
+        following_t: list[float] = []            # plan times of the drives' following errors ...
+        following_e: list[np.ndarray] = []       # ... (4,), NaN where stale: the cycles' tracking errors
         estimator = self._delay
         estimator.maximum = timing["max_playback_delay"]
         estimator.start()
         max_error = 0.0
         code, message = Code.SUCCESS, ""
         stopping: Piece | None = None
+        paused_logged = False
         while not self._closing:
             wall = self._now()
             now = wall - timeline.delay  # plan time
@@ -872,10 +876,25 @@ class TrajectoryNode(Node):
                 errors = np.abs(q_meas - timeline.commanded(plan_t))
                 # Judged on receipt times: after a stall of this process a generous age is needed.
                 following = self._following_errors(wall, max_age=timing["state_timeout"])
-                current = (q_meas[-1] - timeline.commanded(plan_t[-1:])[0]) if following is None else following
-                if following is not None:
-                    errors = np.abs(following)[None, :]
-                worst = float(np.max(errors))
+                current = (q_meas[-1] - timeline.commanded(plan_t[-1:])[0]) if following is None else \
+                    np.nan_to_num(following)
+                if following is not None and np.any(np.isfinite(following)):
+                    errors = np.abs(following[np.isfinite(following)])[None, :]
+                    following_t.append(now)
+                    following_e.append(following)
+                    if not np.all(np.isfinite(following)) and not paused_logged:
+                        paused_logged = True
+                        stale = [settings.model.joint_names[k] for k in range(4) if not math.isfinite(following[k])]
+                        self.get_logger().warning(f"no fresh drive_states of {', '.join(stale)}: the path "
+                                                  "is judged on the other joints' following errors meanwhile")
+                elif following is not None:
+                    # The bridge reports its following errors but none is fresh (this process stalled):
+                    # no path measurement now. joint_states against the plan is no substitute at these
+                    # speeds: the time a position was measured on the bridge's (paused) clock is only
+                    # known to a few SYNC periods, tens of mrad at 30 rad/s. The bridge itself checks the
+                    # following error at every SYNC; the path is judged again with the next drive_states.
+                    errors = None
+                worst = float(np.max(errors)) if errors is not None else 0.0
                 max_error = max(max_error, worst)
                 if stopping is None and worst > path_tolerance:
                     k = min(int(np.argmax(np.max(errors, axis=1))), len(t_meas) - 1)
@@ -910,7 +929,8 @@ class TrajectoryNode(Node):
             self.get_logger().info(f"bridge playback delay at the end: {timeline.delay * 1e3:.0f} ms")
         cat = lambda parts, empty: np.concatenate(parts) if parts else empty  # noqa: E731
         return {"code": code, "message": message, "max_error": max_error, "t": cat(recorded_t, np.empty(0)),
-                "q": cat(recorded_q, np.empty((0, 4))), "tp": cat(recorded_plan_t, np.empty(0))}
+                "q": cat(recorded_q, np.empty((0, 4))), "tp": cat(recorded_plan_t, np.empty(0)),
+                "following_t": np.array(following_t), "following": np.array(following_e).reshape(-1, 4)}
 
     def _settle(self, timeline: Timeline, settings: Settings, goal_tolerance: float, goal_time: float,
                 record: dict) -> tuple[float, float | None]:
@@ -1167,6 +1187,12 @@ class TrajectoryNode(Node):
                 if inside.any():
                     local = t[inside] - piece.start
                     msg.max_tracking_error = float(np.max(np.abs(q[inside] - plan.joint_state_at(local))))
+                    # With the bridge's following errors, the same measure as the path check (see _monitor).
+                    following_t, following = record.get("following_t"), record.get("following")
+                    if following_t is not None and len(following_t):
+                        judged = (following_t >= piece.start) & (following_t <= piece.end)
+                        if judged.any() and np.isfinite(following[judged]).any():
+                            msg.max_tracking_error = float(np.nanmax(np.abs(following[judged])))
                     planned = piece.trajectory.evaluate(local)[0]
                     valid = np.all(np.isfinite(X_meas[inside]), axis=1)
                     if valid.any():
