@@ -375,12 +375,7 @@ def test_fuzz_every_request_gets_a_code(setup):
     assert good.codes[0].val == ErrorCode.SUCCESS
 
 
-@pytest.mark.parametrize("signal_name", [
-    "SIGINT",
-    pytest.param("SIGTERM", marks=pytest.mark.xfail(
-        reason="common.run_node replaces rclpy's SIGTERM handler with a Python one, which cannot run while "
-               "the main thread waits inside executor.spin(); reported to the lead", strict=False)),
-])
+@pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
 def test_node_process_exits_cleanly_on_signals(ros, signal_name, tmp_path):
     """`python -m par4_ros.nodes.kinematics_node` serves, then exits with code 0 on SIGINT and SIGTERM."""
     import os
