@@ -70,8 +70,9 @@ def check_run(out: pathlib.Path, output: str, code: int, cycles: int, namespace:
     assert span > cycles * planned
     # The bridge publishes joint_states at its configured rate (200 Hz); allow for start-up and stalls.
     assert 0.5 * 200 * span < len(joint_states) < 1.1 * 200 * span + 10
-    # Every pose the kinematics node published came from a joint state of this stack.
-    assert 0 < len(topic(messages, namespace, "tcp_pose")) <= len(joint_states)
+    # One pose per joint state of this stack (another stack's joint states would double it; the
+    # recorder may miss a few early joint states while its subscription is still being matched).
+    assert 0.9 * len(joint_states) - 20 < len(topic(messages, namespace, "tcp_pose")) < 1.1 * len(joint_states) + 20
     return metrics
 
 
