@@ -727,16 +727,6 @@ class DriveMaster:
             # scheduling for this thread only (Linux applies it to the calling thread).
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.config.realtime_priority))
-                # The other threads of this process share the GIL with SYNC: if one of them is preempted
-                # by another process while it holds the GIL, SYNC waits (priority inversion). They get
-                # the lowest real-time priority, below SYNC.
-                own = threading.get_native_id()
-                for task in os.listdir("/proc/self/task"):
-                    if int(task) != own:
-                        try:
-                            os.sched_setscheduler(int(task), os.SCHED_FIFO, os.sched_param(1))
-                        except OSError:
-                            pass
                 self._event(f"SYNC thread runs SCHED_FIFO priority {self.config.realtime_priority}")
             except (AttributeError, OSError) as error:
                 self._event(f"real-time priority not available ({error}); SYNC runs with normal scheduling")

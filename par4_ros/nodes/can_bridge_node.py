@@ -79,13 +79,6 @@ class CanBridgeNode(Node):
         params = self._current_parameters()
         self.model = Par4Model.from_parameters(params)
         self.master, self.sims, note = factory.build(params, self.model, par4_params=params)
-        if self.master.config.realtime_priority > 0:
-            # Threads created from here on (the executor's) inherit the lowest real-time priority, so
-            # none of them is preempted by another process while holding the GIL that SYNC waits for.
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-            except (AttributeError, OSError) as error:
-                self.get_logger().warn(f"real-time scheduling not available ({error}): SYNC may be late")
         self.get_logger().info(f"{'simulated' if self.sims else 'real'} drives on {params['interface']}:"
                                f"{params['channel']}, {note}")
         self.add_on_set_parameters_callback(self._on_set_parameters)
