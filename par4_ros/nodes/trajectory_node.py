@@ -960,21 +960,24 @@ class TrajectoryNode(Node):
 
     # ------------------------------------------------------------------------------ run_cycles
     def _execute_run_cycles(self, goal_handle):
-        result = RunCycles.Result()
+        return self._execute_goal(goal_handle, RunCycles.Result(), self._run_cycles, "run_cycles")
+
+    def _execute_goal(self, goal_handle, result, body, name: str):
+        """One goal at a time; every failure becomes a coded, aborted result (never a dead node)."""
         if not self._acquire():
             result.code = error_code(Code.BUSY, "another goal is active; goals are rejected, not preempted")
             goal_handle.abort()
             return result
         settings = self._settings
         try:
-            return self._run_cycles(goal_handle, settings, result)
+            return body(goal_handle, settings, result)
         except GoalFailure as failure:
             result.code = error_code(failure.code, failure.message)
-            self.get_logger().warn(f"run_cycles: {failure.code.name}: {failure.message}")
+            self.get_logger().warn(f"{name}: {failure.code.name}: {failure.message}")
             goal_handle.abort()
             return result
         except Exception as error:  # never leave a goal hanging or the node dead
-            self.get_logger().error(f"run_cycles failed: {error!r}")
+            self.get_logger().error(f"{name} failed: {error!r}")
             result.code = error_code(Code.PLANNING_FAILED, f"internal error: {error!r}")
             goal_handle.abort()
             return result
@@ -1206,27 +1209,7 @@ class TrajectoryNode(Node):
 
     # ------------------------------------------------------------------------------ move_to
     def _execute_move_to(self, goal_handle):
-        result = MoveTo.Result()
-        if not self._acquire():
-            result.code = error_code(Code.BUSY, "another goal is active; goals are rejected, not preempted")
-            goal_handle.abort()
-            return result
-        settings = self._settings
-        try:
-            return self._move_to(goal_handle, settings, result)
-        except GoalFailure as failure:
-            result.code = error_code(failure.code, failure.message)
-            self.get_logger().warn(f"move_to: {failure.code.name}: {failure.message}")
-            goal_handle.abort()
-            return result
-        except Exception as error:
-            self.get_logger().error(f"move_to failed: {error!r}")
-            result.code = error_code(Code.PLANNING_FAILED, f"internal error: {error!r}")
-            goal_handle.abort()
-            return result
-        finally:
-            self._states.stop()
-            self._release()
+        return self._execute_goal(goal_handle, MoveTo.Result(), self._move_to, "move_to")
 
     def _move_to(self, goal_handle, settings: Settings, result):
         request = goal_handle.request
