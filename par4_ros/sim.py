@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import math
 import os
 import pathlib
 import signal
@@ -154,9 +155,11 @@ def report(outcome: dict, analysis_output: str, out: pathlib.Path) -> None:
     if outcome["time_scaling"] > 1.0:
         print(f"slowed by {outcome['time_scaling']:.3f} to meet the torque limits")
     times = outcome["cycle_times"]
-    if times:
-        print(f"measured cycles: {len(times)}, mean {sum(times) / len(times):.4f} s, "
-              f"min {min(times):.4f} s, max {max(times):.4f} s")
+    finite = [t for t in times if math.isfinite(t)]
+    if finite:
+        unmeasured = f" ({len(times) - len(finite)} not measurable: gaps in joint_states)" if len(finite) < len(times) else ""
+        print(f"measured by the trajectory node: {len(times)} cycles, mean {sum(finite) / len(finite):.4f} s, "
+              f"min {min(finite):.4f} s, max {max(finite):.4f} s (wall clock){unmeasured}")
     print(f"max joint tracking error: {outcome['max_tracking_error'] * 1e3:.3f} mrad")
     print(analysis_output.rstrip())
     print(f"outputs: {out}")
