@@ -33,6 +33,8 @@ def parse_args(argv):
     parser.add_argument("--speed", type=float, default=3.8, help="tool-point speed limit, m/s (paper: 3.8)")
     parser.add_argument("--acceleration", type=float, default=130.0,
                         help="tool-point acceleration limit, m/s^2 (paper: 130 = 13 G)")
+    parser.add_argument("--clearance", type=float, default=0.005,
+                        help="corner-rounding clearance above the end points, m (default 5 mm, as adept_fast_cycle_s)")
     parser.add_argument("--namespace", default="", help="namespace of the stack")
     parser.add_argument("--out", default=None, help="output directory (default out/sim-<time>)")
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for each step")
@@ -41,6 +43,8 @@ def parse_args(argv):
         parser.error("--cycles must be at least 1")
     if not (args.speed > 0 and args.acceleration > 0):
         parser.error("--speed and --acceleration must be positive")
+    if not 0 < args.clearance <= 0.025:
+        parser.error("--clearance must be in (0, 0.025] m (the lift height)")
     return args
 
 
@@ -101,7 +105,7 @@ def operate(args, namespace: str) -> dict:
         action = ActionClient(node, RunCycles, "run_cycles")
         if not action.wait_for_server(timeout_sec=args.timeout):
             raise RuntimeError("run_cycles action server not available")
-        goal = RunCycles.Goal(cycle=CycleSpec(type=CycleSpec.TYPE_ADEPT),
+        goal = RunCycles.Goal(cycle=CycleSpec(type=CycleSpec.TYPE_ADEPT, clearance_height=args.clearance),
                               limits=MotionLimits(max_speed=args.speed, max_acceleration=args.acceleration),
                               cycles=args.cycles)
         last_cycle = [-1]

@@ -17,7 +17,7 @@ def run() -> list[Figure]:
         if result.returncode != 0 or not summary.exists():
             raise RuntimeError(f"par4_sim failed:\n{result.stdout[-2000:]}")
         row = next(csv.DictReader(summary.open()))
-    note = "10 Adept cycles, 3.8 m/s, 130 m/s^2, jerk 20000 m/s^3, tool-point limits, clearance 10 mm (config)"
+    note = "10 Adept cycles, 3.8 m/s, 130 m/s^2, jerk 20000 m/s^3, tool-point limits, clearance 5 mm"
     return [
         Figure("demo_cycle_time_s", float(row["cycle_time_mean"]), "s", note + "; measured in the bag, plan clock"),
         Figure("demo_planned_cycle_time_s", float(row["planned_cycle_time_mean"]), "s", note),
