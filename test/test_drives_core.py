@@ -243,7 +243,7 @@ def test_shipped_config_is_valid():
 
 @pytest.mark.parametrize("key,value", [("sync_period", 0.0001), ("sync_period", 0.0012345), ("node_ids", [1, 2, 3]),
                                        ("node_ids", [1, 1, 2, 3]), ("node_ids", [1, 2, 3, 128]),
-                                       ("interface", "udp_multicast"), ("feedforward", "magic"),
+                                       ("interface", "no_such_interface"), ("feedforward", "magic"),
                                        ("heartbeat_timeout", 0.01), ("simulate", "yes"), ("bitrate", 1.5),
                                        ("following_error_limit", float("nan"))])
 def test_bad_config_rejected(key, value):
