@@ -1,6 +1,7 @@
 """What every par4_ros node shares: config-declared parameters, error codes, a clean main loop."""
 from __future__ import annotations
 
+import math
 import os
 import sys
 from typing import Any, Callable, Iterable, Mapping
@@ -65,6 +66,31 @@ def nested_parameters(node: Node, prefixes: Iterable[str] = ()) -> dict[str, Any
         value = parameter.value
         flat[name] = list(value) if isinstance(value, (list, tuple)) or hasattr(value, "tolist") else value
     return unflatten(flat)
+
+
+# A quaternion counts as unit, and as a pure yaw, within these tolerances.
+UNIT_TOLERANCE = 1e-6
+TILT_TOLERANCE = 1e-6
+
+
+def pose_to_x(position, orientation) -> tuple[tuple[float, float, float, float] | None, Code, str]:
+    """(x, y, z, yaw) of a position and quaternion, or (None, code, message) for NaN/inf, a non-unit
+    quaternion, or one that tilts the tool (a Par4 only yaws about z)."""
+    values = (position.x, position.y, position.z, orientation.x, orientation.y, orientation.z, orientation.w)
+    if not all(math.isfinite(v) for v in values):
+        return None, Code.INVALID_INPUT, "pose contains NaN or infinity"
+    norm = math.sqrt(sum(v * v for v in values[3:]))
+    if abs(norm - 1.0) > UNIT_TOLERANCE:
+        return None, Code.INVALID_INPUT, f"orientation quaternion is not unit (norm {norm:.9g})"
+    if math.hypot(orientation.x, orientation.y) > TILT_TOLERANCE:
+        return None, Code.TILTED_ORIENTATION, ("orientation tilts the tool (quaternion x, y = "
+                                               f"{orientation.x:.3g}, {orientation.y:.3g}); a Par4 only yaws about z")
+    return (position.x, position.y, position.z, 2.0 * math.atan2(orientation.z, orientation.w)), Code.SUCCESS, ""
+
+
+def yaw_quaternion(phi: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by phi about z."""
+    return 0.0, 0.0, math.sin(phi / 2), math.cos(phi / 2)
 
 
 def error_code(code: int, message: str = "") -> ErrorCode:

@@ -28,13 +28,11 @@ from ..codes import Code
 from ..config import ConfigError, flatten, load_parameters, unflatten
 from ..kinematics import Par4Kinematics, describe
 from ..model import Par4Model
-from .common import declare_config_parameters, error_code, nested_parameters, run_node
+from .common import (declare_config_parameters, error_code, nested_parameters, pose_to_x, run_node,
+                     yaw_quaternion)
 
 NODE_NAME = "kinematics"
 MODEL_PREFIXES = ("geometry.", "limits.", "joint_names", "base_frame", "tool_frame")
-# A quaternion counts as unit, and as a pure yaw, within these tolerances.
-UNIT_TOLERANCE = 1e-6
-TILT_TOLERANCE = 1e-6
 
 RANGES = {
     "geometry.base_radius": (1e-3, 10.0),
@@ -85,11 +83,6 @@ def _doubles(values: np.ndarray) -> array.array:
 
 def _int32s(values: np.ndarray) -> array.array:
     return array.array("i", np.ascontiguousarray(values, dtype=np.int32).tobytes())
-
-
-def yaw_quaternion(phi: float) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation by phi about z."""
-    return 0.0, 0.0, math.sin(phi / 2), math.cos(phi / 2)
 
 
 class KinematicsNode(Node):
@@ -159,17 +152,7 @@ class KinematicsNode(Node):
         frame = pose_stamped.header.frame_id
         if frame not in ("", model.base_frame):
             return None, Code.FRAME, f"unknown frame_id '{frame}' (only '{model.base_frame}' or empty)"
-        p, o = pose_stamped.pose.position, pose_stamped.pose.orientation
-        values = (p.x, p.y, p.z, o.x, o.y, o.z, o.w)
-        if not all(math.isfinite(v) for v in values):
-            return None, Code.INVALID_INPUT, "pose contains NaN or infinity"
-        norm = math.sqrt(o.x * o.x + o.y * o.y + o.z * o.z + o.w * o.w)
-        if abs(norm - 1.0) > UNIT_TOLERANCE:
-            return None, Code.INVALID_INPUT, f"orientation quaternion is not unit (norm {norm:.9g})"
-        if math.hypot(o.x, o.y) > TILT_TOLERANCE:
-            return None, Code.TILTED_ORIENTATION, ("orientation tilts the tool (quaternion x, y = "
-                                                   f"{o.x:.3g}, {o.y:.3g}); a Par4 only yaws about z")
-        return (p.x, p.y, p.z, 2.0 * math.atan2(o.z, o.w)), Code.SUCCESS, ""
+        return pose_to_x(pose_stamped.pose.position, pose_stamped.pose.orientation)
 
     def _joints_from_state(self, state: JointState, model: Par4Model):
         """q in chain order from a JointState (names empty or any order of the joint names)."""
@@ -291,41 +274,30 @@ class KinematicsNode(Node):
         o.x, o.y, o.z, o.w = yaw_quaternion(float(X[3])) if math.isfinite(X[3]) else (math.nan,) * 4
 
     def _solve_ik_batch(self, request, response):
-        with self._lock:
-            kin = self.kin
-        flat = np.asarray(request.poses, dtype=float)
-        if flat.size % 4:
-            response.status = error_code(Code.INVALID_INPUT, f"poses has length {flat.size}, not a multiple of 4")
-            return response
-        n = flat.size // 4
-        if n > self._max_batch():
-            response.status = error_code(Code.INVALID_INPUT, f"{n} poses exceed max_batch_poses")
-            return response
-        ik = kin.inverse(flat.reshape(n, 4))
-        q = np.where((ik.code == Code.SUCCESS)[:, None], ik.q, np.nan)
-        response.joint_positions = _doubles(q)
-        response.codes = _int32s(ik.code)
-        response.status = self._batch_status(ik.code, "poses")
+        q, codes, status = self._solve_batch(request.poses, "poses", "poses", lambda kin, x: kin.inverse(x), "q")
+        response.joint_positions, response.codes, response.status = q, codes, status
         return response
 
     def _solve_fk_batch(self, request, response):
+        X, codes, status = self._solve_batch(request.joint_positions, "joint_positions", "joint sets",
+                                             lambda kin, q: kin.forward(q), "X")
+        response.poses, response.codes, response.status = X, codes, status
+        return response
+
+    def _solve_batch(self, values, field: str, what: str, solve, output: str):
+        """Flat 4-per-item array -> (flat solutions, NaN where not solved; codes; overall status)."""
         with self._lock:
             kin = self.kin
-        flat = np.asarray(request.joint_positions, dtype=float)
+        flat = np.asarray(values, dtype=float)
         if flat.size % 4:
-            response.status = error_code(Code.INVALID_INPUT,
-                                         f"joint_positions has length {flat.size}, not a multiple of 4")
-            return response
+            return (array.array("d"), array.array("i"),
+                    error_code(Code.INVALID_INPUT, f"{field} has length {flat.size}, not a multiple of 4"))
         n = flat.size // 4
         if n > self._max_batch():
-            response.status = error_code(Code.INVALID_INPUT, f"{n} joint sets exceed max_batch_poses")
-            return response
-        fk = kin.forward(flat.reshape(n, 4))
-        X = np.where((fk.code == Code.SUCCESS)[:, None], fk.X, np.nan)
-        response.poses = _doubles(X)
-        response.codes = _int32s(fk.code)
-        response.status = self._batch_status(fk.code, "joint sets")
-        return response
+            return array.array("d"), array.array("i"), error_code(Code.INVALID_INPUT, f"{n} {what} exceed max_batch_poses")
+        result = solve(kin, flat.reshape(n, 4))
+        solved = np.where((result.code == Code.SUCCESS)[:, None], getattr(result, output), np.nan)
+        return _doubles(solved), _int32s(result.code), self._batch_status(result.code, what)
 
     @staticmethod
     def _batch_status(codes: np.ndarray, what: str):

@@ -61,14 +61,12 @@ from ..model import Par4Model
 from ..motion_check import JointPlan, MotionChecker
 from ..trajectory import (CartesianTrajectory, CycleGeometry, PlanningError, ToolLimits, hold,
                           plan_cycle, plan_line, plan_move, plan_stop)
-from .common import declare_config_parameters, error_code, nested_parameters, run_node
+from .common import declare_config_parameters, error_code, nested_parameters, pose_to_x, run_node, yaw_quaternion
 from .kinematics_node import RANGES as MODEL_RANGES
 
 NODE_NAME = "trajectory"
 ROBOT_PREFIXES = ("geometry.", "limits.", "dynamics.", "joint_names", "base_frame", "tool_frame")
 OWN_PREFIXES = ("motion.", "cycle.", "approach.", "timing.", "tolerances.")
-UNIT_TOLERANCE = 1e-6
-TILT_TOLERANCE = 1e-6
 
 RANGES = {
     **MODEL_RANGES,
@@ -442,17 +440,12 @@ def _finite_nonnegative(name: str, value: float) -> float:
     return value
 
 
-def pose_to_x(position, orientation, name: str) -> np.ndarray:
-    """(x, y, z, yaw) of a position + quaternion, refusing NaN, non-unit and tilted orientations."""
-    values = (position.x, position.y, position.z, orientation.x, orientation.y, orientation.z, orientation.w)
-    if not all(math.isfinite(v) for v in values):
-        raise GoalFailure(Code.INVALID_INPUT, f"{name}: contains NaN or infinity")
-    norm = math.sqrt(sum(v * v for v in values[3:]))
-    if abs(norm - 1.0) > UNIT_TOLERANCE:
-        raise GoalFailure(Code.INVALID_INPUT, f"{name}: orientation quaternion is not unit (norm {norm:.9g})")
-    if math.hypot(orientation.x, orientation.y) > TILT_TOLERANCE:
-        raise GoalFailure(Code.TILTED_ORIENTATION, f"{name}: orientation tilts the tool; a Par4 only yaws")
-    return np.array([position.x, position.y, position.z, 2.0 * math.atan2(orientation.z, orientation.w)])
+def pose_as_x(position, orientation, name: str) -> np.ndarray:
+    """(x, y, z, yaw) of a position + quaternion; GoalFailure for NaN, non-unit and tilted orientations."""
+    X, code, message = pose_to_x(position, orientation)
+    if X is None:
+        raise GoalFailure(code, f"{name}: {message}")
+    return np.array(X)
 
 
 def stamp_to_seconds(stamp) -> float:
@@ -478,7 +471,8 @@ def seconds_to_duration(t: float) -> DurationMsg:
 def yaw_orientation(phi: float):
     from geometry_msgs.msg import Quaternion
 
-    return Quaternion(x=0.0, y=0.0, z=math.sin(phi / 2), w=math.cos(phi / 2))
+    x, y, z, w = yaw_quaternion(phi)
+    return Quaternion(x=x, y=y, z=z, w=w)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -655,8 +649,8 @@ class TrajectoryNode(Node):
             except PlanningError as error:
                 raise GoalFailure(error.code, error.message) from error
         if spec.type == CycleSpec.TYPE_PICK_PLACE:
-            pick = pose_to_x(spec.pick.position, spec.pick.orientation, "cycle.pick")
-            place = pose_to_x(spec.place.position, spec.place.orientation, "cycle.place")
+            pick = pose_as_x(spec.pick.position, spec.pick.orientation, "cycle.pick")
+            place = pose_as_x(spec.place.position, spec.place.orientation, "cycle.place")
             return CycleGeometry(pick, place, lift, clearance, spec.dwell_time)
         raise GoalFailure(Code.INVALID_INPUT, f"cycle.type: unknown type {spec.type} (0 Adept, 1 pick/place)")
 
@@ -1216,7 +1210,7 @@ class TrajectoryNode(Node):
         frame = request.target.header.frame_id
         if frame not in ("", settings.model.base_frame):
             raise GoalFailure(Code.FRAME, f"unknown frame_id '{frame}' (only '{settings.model.base_frame}' or empty)")
-        target = pose_to_x(request.target.pose.position, request.target.pose.orientation, "target")
+        target = pose_as_x(request.target.pose.position, request.target.pose.orientation, "target")
         limits, scaling = self._limits_from_msg(request.limits, settings)
         lift = _finite_nonnegative("lift_height", request.lift_height) or settings.cycle["lift_height"]
         path_tol, goal_tol, goal_time = self._tolerances(request, settings)
