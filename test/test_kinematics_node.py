@@ -21,6 +21,7 @@ def setup(executor):
     node = KinematicsNode(namespace=namespace)
     client_node = Node("kin_client", namespace=namespace)
     executor.add_node(node)
+    executor.add_node(node.service_node)
     executor.add_node(client_node)
     yield node, client_node
 
@@ -377,7 +378,8 @@ def test_fuzz_every_request_gets_a_code(setup):
 
 @pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
 def test_node_process_exits_cleanly_on_signals(ros, signal_name, tmp_path):
-    """`python -m par4_ros.nodes.kinematics_node` serves, then exits with code 0 on SIGINT and SIGTERM."""
+    """`python -m par4_ros.nodes.kinematics_node` serves, then exits with code 0 on SIGINT and SIGTERM; a
+    process-wide node rename gives the node and its services companion distinct names."""
     import os
     import pathlib
     import signal
@@ -391,7 +393,8 @@ def test_node_process_exits_cleanly_on_signals(ros, signal_name, tmp_path):
 
     namespace = f"/kin_proc_{os.getpid()}_{next(_COUNTER)}"
     process = ManagedProcess("kinematics", [sys.executable, "-m", "par4_ros.nodes.kinematics_node"]
-                             + ros_args(namespace), log_path=pathlib.Path(tmp_path / "kinematics.log"))
+                             + ros_args(namespace) + ["-r", "__node:=kin_left"],
+                             log_path=pathlib.Path(tmp_path / "kinematics.log"))
     process.start(env=dict(os.environ))
     node = ros.create_node("kin_proc_client", namespace=namespace)
     executor = SingleThreadedExecutor()
@@ -402,6 +405,8 @@ def test_node_process_exits_cleanly_on_signals(ros, signal_name, tmp_path):
         future = client.call_async(SolveIK.Request(poses=[pose(0, 0, -0.9)]))
         executor.spin_until_future_complete(future, timeout_sec=10.0)
         assert future.result().codes[0].val == 1
+        names = {(ns, name) for name, ns in node.get_node_names_and_namespaces()}
+        assert {(namespace, "kin_left"), (namespace, "kin_left_services")} <= names, names
     finally:
         executor.remove_node(node)
         node.destroy_node()

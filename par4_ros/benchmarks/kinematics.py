@@ -104,7 +104,9 @@ def service_figures(calls: int = 2000) -> list[Figure]:
     context = rclpy.Context()
     rclpy.init(context=context)
     try:
-        node = rclpy.create_node("bench_kinematics_client", namespace=namespace, context=context)
+        # A lean caller: no parameter services of its own, so its executor waits on the clients only.
+        node = rclpy.create_node("bench_kinematics_client", namespace=namespace, context=context,
+                                 start_parameter_services=False)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         single = node.create_client(SolveIK, "solve_ik")
@@ -157,7 +159,8 @@ def service_figures(calls: int = 2000) -> list[Figure]:
         node_process.stop()
     os.unlink(log)  # kept only when something failed, for the traceback's hint
     note = (f"one pose per SolveIK call, {calls} calls, {machine}, client in the benchmark process, node in another "
-            "(Fast DDS, localhost), client spin_once loop; node: SingleThreadedExecutor")
+            "(Fast DDS, localhost), client node without parameter services, spin_once loop; the node's services on "
+            "their own node and SingleThreadedExecutor")
     return [
         Figure("ik_service_p50_ms", float(np.percentile(latencies_ms, 50)), "ms", note),
         Figure("ik_service_p99_ms", float(np.percentile(latencies_ms, 99)), "ms", note),

@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import threading
 from typing import Any, Callable, Iterable, Mapping
 
 # The simulated robot's default: discovery stays on this host unless the user widened it.
@@ -117,27 +118,46 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, ex
     """rclpy.init, build the node, spin it; SIGINT and SIGTERM end it cleanly with exit code 0.
 
     rclpy.init installs handlers for both signals (SignalHandlerOptions.ALL): they shut the context
-    down, which ends spin(), and the node's close() then releases its resources.
+    down, which ends spin(), and the node's close() then releases its resources. Nodes listed in the
+    node's `dedicated_nodes` get a single-threaded executor each, in a thread of their own.
     """
     rclpy.init(args=sys.argv if args is None else args)
     node = None
     executor = make_executor(executor, num_threads)
+    dedicated: list[tuple[SingleThreadedExecutor, threading.Thread]] = []
     try:
         node = node_factory()
         executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        for extra in getattr(node, "dedicated_nodes", ()):
+            extra_executor = SingleThreadedExecutor()
+            extra_executor.add_node(extra)
+            thread = threading.Thread(target=_spin_until_shutdown, args=(extra_executor,),
+                                      name=f"spin {extra.get_name()}", daemon=True)
+            thread.start()
+            dedicated.append((extra_executor, thread))
+        _spin_until_shutdown(executor, reraise=True)
+    except KeyboardInterrupt:  # during the node's construction
         pass
-    except RuntimeError:
-        # A signal can shut the context down while the executor takes a message; that is a stop, not a crash.
-        if rclpy.ok():
-            raise
     finally:
         close = getattr(node, "close", None)
         if callable(close):
             close()  # nodes that own resources (bus, bag) release them before the context goes
+        for extra_executor, thread in dedicated:
+            extra_executor.shutdown(timeout_sec=1.0)  # also ends its spin
+            thread.join(timeout=2.0)
         executor.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def _spin_until_shutdown(executor, reraise: bool = False) -> None:
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except RuntimeError:
+        # A signal can shut the context down while the executor takes a message; that is a stop, not a crash.
+        if rclpy.ok() and reraise:
+            raise

@@ -5,6 +5,10 @@ solve_fk_batch (flat arrays), analyze_pose. Subscribes joint_states (sensor_msgs
 publishes tcp_pose (geometry_msgs/PoseStamped, frame par4_base, the JointState's stamp).
 Parameters: geometry.* and limits.* of config/par4.yaml (plus joint_names, base_frame, tool_frame);
 updates are validated by building a new model, and a rejected update keeps the last good one.
+
+The five services live on a companion node `<name>_services` (same namespace, no parameters of its own)
+spun by an executor of its own: a request then waits on a set of five services only, not behind the
+parameter services and joint_states of the main node, which saves about 0.1 ms per call here.
 """
 from __future__ import annotations
 
@@ -106,17 +110,31 @@ class KinematicsNode(Node):
             raise SystemExit(f"kinematics: invalid parameters: {error}") from error
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
+        self.service_node = self._create_service_node()
+        self.dedicated_nodes = (self.service_node,)  # run_node spins each on an executor of its own
         services = ReentrantCallbackGroup()
-        self.create_service(SolveIK, "solve_ik", self._solve_ik, callback_group=services)
-        self.create_service(SolveFK, "solve_fk", self._solve_fk, callback_group=services)
-        self.create_service(SolveIKBatch, "solve_ik_batch", self._solve_ik_batch, callback_group=services)
-        self.create_service(SolveFKBatch, "solve_fk_batch", self._solve_fk_batch, callback_group=services)
-        self.create_service(AnalyzePose, "analyze_pose", self._analyze_pose, callback_group=services)
+        for srv_type, name, callback in ((SolveIK, "solve_ik", self._solve_ik),
+                                         (SolveFK, "solve_fk", self._solve_fk),
+                                         (SolveIKBatch, "solve_ik_batch", self._solve_ik_batch),
+                                         (SolveFKBatch, "solve_fk_batch", self._solve_fk_batch),
+                                         (AnalyzePose, "analyze_pose", self._analyze_pose)):
+            self.service_node.create_service(srv_type, name, callback, callback_group=services)
         self._tcp_pub = self.create_publisher(PoseStamped, "tcp_pose", QoSProfile(depth=10))
         self.create_subscription(JointState, "joint_states", self._on_joint_states, qos_profile_sensor_data,
                                  callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info("kinematics ready (solve_ik, solve_fk, solve_ik_batch, solve_fk_batch, "
                                "analyze_pose; joint_states -> tcp_pose)")
+
+    def _create_service_node(self) -> Node:
+        """The companion node of the services: named after this node (whatever remapping gave it) and in
+        its namespace; local remaps pin both, since a process-wide `__node:=` would rename it too."""
+        name, namespace = f"{self.get_name()}_services", self.get_namespace()
+        return Node(name, namespace=namespace, context=self.context, start_parameter_services=False,
+                    cli_args=["--ros-args", "-r", f"__node:={name}", "-r", f"__ns:={namespace}"])
+
+    def destroy_node(self) -> None:
+        self.service_node.destroy_node()
+        super().destroy_node()
 
     # ------------------------------------------------------------------------------ parameters
     def _install(self, model: Par4Model) -> None:
