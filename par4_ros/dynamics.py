@@ -151,6 +151,8 @@ class TorqueBreakdown:
     qdd: np.ndarray
     code: np.ndarray  # (N,) int, Code values: the kinematics' code, INVALID_INPUT or SINGULAR
     valid: np.ndarray = field(repr=False)  # (N,) bool: torques computed
+    # (N,) internal-singularity margin of the IK (NaN where no IK); None when not computed
+    margin: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def inertial(self) -> np.ndarray:
@@ -162,6 +164,8 @@ class TorqueBreakdown:
 
     def peak(self) -> np.ndarray:
         """Peak |tau| per motor over the valid samples, (4,)."""
+        if self.valid.all():
+            return np.max(np.abs(self.total), axis=0)
         if not self.valid.any():
             return np.full(N_CHAINS, np.nan)
         return np.max(np.abs(self.total[self.valid]), axis=0)
@@ -190,11 +194,14 @@ class Par4Dynamics:
         if self.params.arm_com_distance > geometry.arm_length:
             raise ConfigError(f"dynamics.arm_com_distance: {self.params.arm_com_distance} m lies beyond the "
                               f"arm (geometry.arm_length = {geometry.arm_length} m)")
-        if kinematics is None:
-            from .kinematics import Par4Kinematics  # the project's one kinematics
+        from .kinematics import Par4Kinematics  # the project's one kinematics
 
+        if kinematics is None:
             kinematics = Par4Kinematics(model)
         self.kinematics = kinematics
+        # The one-pass torques reuse the IK's intermediates; another kinematics (a subclass, a test
+        # double, one of another model) goes through its public methods instead.
+        self._fused = type(kinematics) is Par4Kinematics and (kinematics.model is model or kinematics.model == model)
         p = self.params
         self.actuator_inertia = np.full(N_CHAINS, p.arm_inertia + p.motor_inertia
                                         + p.forearm_rod_mass * geometry.arm_length ** 2)
@@ -225,6 +232,22 @@ class Par4Dynamics:
         X, Xd, Xdd = (_as_samples(name, value) for name, value in (("X", X), ("Xd", Xd), ("Xdd", Xdd)))
         if not X.shape == Xd.shape == Xdd.shape:
             raise ValueError(f"X, Xd, Xdd must have the same shape, got {X.shape}, {Xd.shape}, {Xdd.shape}")
+        if not self._fused:
+            return self._torques_general(X, Xd, Xdd)
+        n = X.shape[0]
+        if n <= _BLOCK:
+            out = self._torque_block(X, Xd, Xdd)
+        else:  # blocks keep the temporaries in cache; every sample is computed on its own
+            blocks = [self._torque_block(X[k:k + _BLOCK], Xd[k:k + _BLOCK], Xdd[k:k + _BLOCK])
+                      for k in range(0, n, _BLOCK)]
+            out = {name: np.concatenate([block[name] for block in blocks]) for name in blocks[0]}
+        return TorqueBreakdown(total=out["total"], contributions={name: out[name] for name in CONTRIBUTIONS},
+                               static=out["static"], q=out["q"], qd=out["qd"], qdd=out["qdd"], code=out["code"],
+                               valid=out["valid"], margin=out["margin"])
+
+    def _torques_general(self, X, Xd, Xdd) -> TorqueBreakdown:
+        """torques() through the kinematics' public interface (IK, jacobians, joint_accelerations), for a
+        kinematics other than Par4Kinematics itself (a subclass may change any of them)."""
         n = X.shape[0]
         finite = np.all(np.isfinite(X) & np.isfinite(Xd) & np.isfinite(Xdd), axis=1)
         code = np.full(n, int(Code.INVALID_INPUT), dtype=np.int64)
@@ -320,6 +343,130 @@ class Par4Dynamics:
         }
         return parts, mapped[:, :, 4] + gravity, qd, qdd
 
+    def _torque_block(self, X, Xd, Xdd) -> dict[str, np.ndarray]:
+        """torques() for one block of samples. Every sample is computed in one vectorised pass from
+        the IK's own intermediates, chain-first (4, n); the rows that fail a stage are set to NaN at
+        the end (no row influences another, so computing them and discarding is the same as skipping)."""
+        p, kin = self.params, self.kinematics
+        n = X.shape[0]
+        if np.isfinite(X).all() and np.isfinite(Xd).all() and np.isfinite(Xdd).all():  # the usual case
+            finite = np.ones(n, dtype=bool)
+        else:
+            finite = np.all(np.isfinite(X) & np.isfinite(Xd) & np.isfinite(Xdd), axis=1)
+        with np.errstate(all="ignore"):
+            ik = kin._inverse_parts(X)
+            code = np.where(finite, ik.code, int(Code.INVALID_INPUT)).astype(np.int64)
+            valid = finite & np.all(np.isfinite(ik.q), axis=1)
+            lx, ly, lz, le, sin_q, cos_q = ik.lx, ik.ly, ik.lz, ik.le, ik.sin_q, ik.cos_q
+            sin_t, cos_t = ik.sin_t, ik.cos_t
+            L, h, rho = kin.L, kin.h, kin.rho
+            # J_x rows (l_i, k_i) with k_i = l_i . dB_i/dphi (zero on half 1, chains 2 and 3); J_q diagonal.
+            k = ik.k
+            jq = -L * (sin_q * le + cos_q * lz)
+            # The kinematics certifies J_x and J_q on SUCCESS rows; check the others (e.g. SINGULAR or
+            # JOINT_LIMITS poses, which still have q) before inverting.
+            unchecked = valid & (code != int(Code.SUCCESS))
+            if unchecked.any():
+                rows = np.flatnonzero(unchecked)
+                jx = np.zeros((rows.size, N_CHAINS, N_CHAINS))
+                jx[:, :, 0], jx[:, :, 1], jx[:, :, 2] = lx[:, rows].T, ly[:, rows].T, lz[:, rows].T
+                jx[:, :2, 3] = k[:, rows].T
+                irregular = rows[~_regular(jx, jq[:, rows].T)]
+                code[irregular] = int(Code.SINGULAR)
+                valid[irregular] = False
+            xd, yd, zd, phi_d = Xd.T
+            # eq. (1): J_x Xd = J_q qd, and its time derivative for qdd (the velocity terms are
+            # |Bd - Ad|^2 + l . d2B/dphi2 phid^2 - l . d2A/dq2 qd^2 per chain).
+            rate = lx * xd + ly * yd + lz * zd
+            rate[:2] += k * phi_d
+            qd = rate / jq
+            arm_rate = L * sin_q * qd
+            rel_x = xd + kin._ex_col * arm_rate
+            rel_y = yd + kin._ey_col * arm_rate
+            rel_z = zd + L * cos_q * qd
+            turn = (-h / rho) * phi_d
+            rel_x[:2] += turn * cos_t
+            rel_y[:2] += turn * sin_t
+            bias = rel_x * rel_x + rel_y * rel_y + rel_z * rel_z - L * (sin_q * lz - cos_q * le) * (qd * qd)
+            bias[:2] += (h / rho ** 2) * (lx[:2] * sin_t - ly[:2] * cos_t) * (phi_d * phi_d)
+            xdd, ydd, zdd, phi_dd = Xdd.T
+            accel = lx * xdd + ly * ydd + lz * zdd
+            accel[:2] += k * phi_dd
+            qdd = (accel + bias) / jq
+
+            # tau = J^T F = J_q J_x^-T F. J_x^T y = F is solved by its structure: with r the row of
+            # k0, k1 of larger magnitude, y_j = (J_x^-1)_{xyz, j} . (F_xyz - l_r F_phi / k_r) + [j = r] F_phi / k_r,
+            # and the xyz rows of J_x^-1 come from the 3x3 system (k1 l_0 - k0 l_1, l_2, l_3) (eliminating phi).
+            use_0 = np.abs(k[0]) >= np.abs(k[1])
+            k_r = np.where(use_0, k[0], k[1])
+            l_r = np.where(use_0, np.stack([lx[0], ly[0], lz[0]]), np.stack([lx[1], ly[1], lz[1]]))
+            m = np.stack([k[1] * lx[0] - k[0] * lx[1], k[1] * ly[0] - k[0] * ly[1], k[1] * lz[0] - k[0] * lz[1]])
+            l2 = np.stack([lx[2], ly[2], lz[2]])
+            l3 = np.stack([lx[3], ly[3], lz[3]])
+            c23 = np.stack(ik.cross_23)  # l_2 x l_3 and det J_x = m . (l_2 x l_3), from the IK
+            c3m, cm2 = _cross(l3, m), _cross(m, l2)
+            inv_det = 1.0 / ik.det
+            # Right-hand sides F = (F_xyz, F_phi), per unit mass or inertia: D's acceleration plus g
+            # (half 1 and payload), C's (half 2, with its phi component dC/dphi . F_C) and phi's e_phi.
+            # The weights' e_z comes last (its dot products are just the z components).
+            g_z = p.gravity
+            theta_d, theta_dd = phi_d / rho, phi_dd / rho
+            centripetal = h * theta_d * theta_d
+            acc_D = np.stack([xdd, ydd, zdd + g_z])
+            acc_C = np.stack([xdd - h * theta_dd * cos_t + centripetal * sin_t,
+                              ydd - h * theta_dd * sin_t - centripetal * cos_t, acc_D[2]])
+            f_phi_C = (-h / rho) * (cos_t * acc_C[0] + sin_t * acc_C[1])
+            forces = [(acc_D, None), (acc_C, f_phi_C), (None, 1.0)]
+            inv_k = 1.0 / k_r
+            rhs = np.empty((len(forces), 3, n))
+            on_r = []  # F_phi / k_r, added on row r
+            for index, (f_xyz, f_phi) in enumerate(forces):
+                if f_phi is None:
+                    rhs[index] = f_xyz
+                    on_r.append(None)
+                    continue
+                scaled = f_phi * inv_k
+                rhs[index] = -l_r * scaled if f_xyz is None else f_xyz - l_r * scaled
+                on_r.append(scaled)
+            y = np.empty((len(forces) + 1, N_CHAINS, n))  # right-hand side, chain, sample
+            d23 = np.einsum("kn,rkn->rn", c23, rhs)
+            y[:-1, 0] = k[1] * d23
+            y[:-1, 1] = -k[0] * d23
+            y[:-1, 2] = np.einsum("kn,rkn->rn", c3m, rhs)
+            y[:-1, 3] = np.einsum("kn,rkn->rn", cm2, rhs)
+            y[-1, 0], y[-1, 1], y[-1, 2], y[-1, 3] = k[1] * c23[2], -k[0] * c23[2], c3m[2], cm2[2]
+            y *= inv_det
+            for index, scaled in enumerate(on_r):
+                if scaled is not None:
+                    y[index, 0] += np.where(use_0, scaled, 0.0)
+                    y[index, 1] += np.where(use_0, 0.0, scaled)
+            y *= jq
+            gravity = (-self.gravity_moment * p.gravity) * cos_q
+            weights = (p.half_1_total_mass + p.half_2_total_mass + p.payload_mass) * p.gravity
+            static = weights * y[-1] + gravity
+            parts = {
+                "actuator_inertia": self.actuator_inertia[:, None] * qdd,
+                "half_1": p.half_1_total_mass * y[0],
+                "half_2": p.half_2_total_mass * y[1],
+                "gravity": gravity,
+                "payload": p.payload_mass * y[0],
+                "tool_inertia": (p.tool_inertia * phi_dd) * y[2],
+            }
+            total = sum(parts.values())
+            # Finite but absurd inputs (say 1e300 m/s^2) can overflow: no torques rather than inf.
+            overflow = valid & ~np.all(np.isfinite(static) & np.isfinite(total), axis=0)
+            code[overflow] = int(Code.INVALID_INPUT)
+            valid &= ~overflow
+        out = {name: value.T for name, value in parts.items()}
+        out.update(total=total.T, static=static.T, q=ik.q, qd=qd.T, qdd=qdd.T)
+        if not valid.all():
+            for name, value in out.items():
+                value = value.copy() if name == "q" else value
+                value[~valid] = np.nan
+                out[name] = value
+        out.update(code=code, valid=valid, margin=ik.margin)
+        return out
+
     # ------------------------------------------------------------------ limits
     def time_scaling_for_limits(self, breakdown: TorqueBreakdown) -> float:
         """Smallest uniform time scaling s >= 1 such that the trajectory played s times slower needs
@@ -340,12 +487,12 @@ class Par4Dynamics:
                              "the time scaling needs a fully computable trajectory")
         static, inertial = breakdown.static, breakdown.inertial
         limits = self.torque_limits[None, :]
-        if np.any(np.abs(static) > limits):
+        if (np.abs(static) > limits).any():
             return math.inf
-        with np.errstate(divide="ignore", invalid="ignore"):
-            # u * inertial <= limit - static when inertial > 0, >= -limit - static when inertial < 0.
-            bound = np.where(inertial > 0, (limits - static) / inertial,
-                             np.where(inertial < 0, (-limits - static) / inertial, np.inf))
+        # u * inertial <= limit - static when inertial > 0, >= -limit - static when inertial < 0; no
+        # bound where the motion adds nothing (divided only where it does: no errstate needed).
+        room = np.where(inertial > 0, limits - static, -limits - static)
+        bound = np.divide(room, inertial, out=np.full(inertial.shape, np.inf), where=inertial != 0)
         u = min(1.0, float(np.min(bound))) if bound.size else 1.0
         if u <= 0.0:
             return math.inf  # a static load sits exactly at the limit and the motion pushes beyond it
@@ -404,6 +551,14 @@ def _as_samples(name: str, value) -> np.ndarray:
     if array.ndim != 2 or array.shape[1] != N_CHAINS:
         raise ValueError(f"{name}: expected shape (N, 4) or (4,), got {np.shape(value)}")
     return array
+
+
+_BLOCK = 8192  # samples per block in torques(), as the kinematics' batch paths
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of component-first (3, n) arrays (np.cross on such small stacks costs more)."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _regular(Jx: np.ndarray, Jq: np.ndarray) -> np.ndarray:

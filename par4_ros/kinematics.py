@@ -34,6 +34,8 @@ from .model import N_CHAINS, Par4Model
 ON_HALF_2 = np.array([1.0, 1.0, 0.0, 0.0])
 # The four triples (i, j, k) of eq. (15).
 TRIPLES = ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3))
+# The triples as index arrays, for all of them in one pass.
+_TRIPLE_I, _TRIPLE_J, _TRIPLE_K = (np.array(column) for column in zip(*TRIPLES))
 # |cos| beyond 1 by less than this is rounding at the workspace border, not an unreachable pose.
 _BORDER_EPS = 1e-12
 # FK Newton steps are clipped (m, rad) so that a start far from the solution cannot jump to another
@@ -72,6 +74,28 @@ class FKResult:
     @property
     def ok(self) -> np.ndarray:
         return self.code == SUCCESS
+
+
+@dataclass(frozen=True)
+class _InverseParts:
+    """Block IK output plus its chain-first (4, n) intermediates: the legs l_i = B_i - A_i (lx, ly, lz),
+    l_i . e_i (le), sin/cos q_i, and sin/cos of the plate angle theta (n,). Rows without a usable IK
+    hold meaningless values there (q, margin are NaN)."""
+
+    q: np.ndarray
+    code: np.ndarray
+    margin: np.ndarray
+    lx: np.ndarray
+    ly: np.ndarray
+    lz: np.ndarray
+    le: np.ndarray
+    sin_q: np.ndarray
+    cos_q: np.ndarray
+    sin_t: np.ndarray
+    cos_t: np.ndarray
+    k: np.ndarray  # (2, n): J_x's last column on chains 0 and 1 (zero on 2 and 3)
+    det: np.ndarray  # (n,) det J_x
+    cross_23: tuple  # l_2 x l_3, three (n,) arrays
 
 
 @dataclass(frozen=True)
@@ -164,6 +188,10 @@ class Par4Kinematics:
              float(self._px[i]), float(self._py[i]), float(self._ex[i]), float(self._ey[i]))
             for i in range(N_CHAINS))
         self._sin_list = self._sin.tolist()
+        # sin(alpha_k - alpha_j) etc. per triple, as (4, 1) columns against (4 triples, n) arrays.
+        self._sin_jk = self._sin[_TRIPLE_J, _TRIPLE_K][:, None].copy()
+        self._sin_ik = self._sin[_TRIPLE_I, _TRIPLE_K][:, None].copy()
+        self._sin_ij = self._sin[_TRIPLE_I, _TRIPLE_J][:, None].copy()
         self._tool_list = tuple(float(v) for v in self.tool)
 
     # ------------------------------------------------------------------------------------------
@@ -219,9 +247,17 @@ class Par4Kinematics:
         return IKResult(q, code, margin)
 
     def _inverse_block(self, X: np.ndarray):
+        parts = self._inverse_parts(X)
+        return parts.q, parts.code, parts.margin
+
+    def _inverse_parts(self, X: np.ndarray) -> "_InverseParts":
+        """The block IK and the intermediate chain-first quantities the Jacobians are made of (the
+        dynamics reuses them instead of rebuilding the legs from q). Call under np.errstate(all=...)."""
         # Chain-first layout: (4, n) arrays, so per-chain rows and reductions over chains are contiguous.
-        finite = np.isfinite(X).all(axis=1)
-        if not finite.all():
+        if np.isfinite(X).all():  # the usual case, without the per-row reduction
+            finite = np.ones(X.shape[0], dtype=bool)
+        else:
+            finite = np.isfinite(X).all(axis=1)
             X = np.where(finite[:, None], X, 0.0)
         x, y, z, phi = np.ascontiguousarray(X.T)
         in_range = np.abs(phi) <= self.max_yaw + _BORDER_EPS
@@ -254,7 +290,10 @@ class Par4Kinematics:
         # J_q = diag(l . dA/dq), normalised by its best value L l: 0 means under-mobility.
         jq_norm = np.abs(sin_q * le + cos_q * lz).min(axis=0) * (1.0 / self.l)
         margin = self._margin_from_le(le, lz)
-        cond_bad = self._jx_condition_exceeds(lx, ly, lz, sin_t, cos_t)
+        # J_x's last column: k_i = l_i . dB_i/dphi on half 2 (chains 0, 1), zero on half 1.
+        k = (-self.h / self.rho) * (lx[:2] * cos_t + ly[:2] * sin_t)
+        det, cross_23 = self._jx_det_parts(lx, ly, lz, k[0], k[1])
+        cond_bad = self._jx_condition_exceeds(lx, ly, lz, k[0], k[1], det)
         limits = ((q < self.q_min) | (q > self.q_max)).any(axis=0)
         singular = (margin < self.margin_threshold) | (jq_norm * self.condition_max < 1.0) | cond_bad
         code = np.where(singular, SINGULAR, SUCCESS).astype(np.int32)
@@ -268,28 +307,23 @@ class Par4Kinematics:
             q = q.copy()
             q[unusable] = np.nan
             margin[unusable] = np.nan
-        return q, code, margin
+        return _InverseParts(q, code, margin, lx, ly, lz, le, sin_q, cos_q, sin_t, cos_t, k, det, cross_23)
 
     def _margin_from_le(self, le: np.ndarray, lz: np.ndarray) -> np.ndarray:
         """Structured eq. (16), chain-first (4, n): f_i x l_i is parallel to (lz e_i, -(l.e_i)), so the
         normalised n_i = (a_i e_i, b_i) and D_ijk reduces to sums of a a b times sin(alpha_k - alpha_j)."""
         inv = 1.0 / np.sqrt(lz * lz + le * le)
         a, b = lz * inv, -le * inv
-        s = self._sin
-        best = None
-        for i, j, k in TRIPLES:
-            d = np.abs(b[i] * (a[j] * a[k] * s[j, k]) - b[j] * (a[i] * a[k] * s[i, k])
-                       + b[k] * (a[i] * a[j] * s[i, j]))
-            best = d if best is None else np.maximum(best, d)
-        return best
+        # All four triples at once, (4 triples, n): fewer and larger array operations.
+        i, j, k = _TRIPLE_I, _TRIPLE_J, _TRIPLE_K
+        a_i, a_j, a_k = a[i], a[j], a[k]
+        d = np.abs(b[i] * (a_j * a_k * self._sin_jk) - b[j] * (a_i * a_k * self._sin_ik)
+                   + b[k] * (a_i * a_j * self._sin_ij))
+        return d.max(axis=0)
 
-    def _jx_condition_exceeds(self, lx, ly, lz, sin_t, cos_t) -> np.ndarray:
-        """cond_2(J_x) > condition_max (chain-first inputs), via a cheap upper bound and an SVD only
-        where the bound is above the limit."""
-        c = -self.h / self.rho
-        k0 = c * (lx[0] * cos_t + ly[0] * sin_t)
-        k1 = c * (lx[1] * cos_t + ly[1] * sin_t)
-        det = self._jx_det(lx, ly, lz, k0, k1)
+    def _jx_condition_exceeds(self, lx, ly, lz, k0, k1, det) -> np.ndarray:
+        """cond_2(J_x) > condition_max (chain-first inputs, k0, k1 J_x's last column, det its
+        determinant), via a cheap upper bound and an SVD only where the bound is above the limit."""
         frobenius2 = (lx * lx + ly * ly + lz * lz).sum(axis=0) + k0 * k0 + k1 * k1
         # 2/|det| (||J||_F / 2)^4 <= cond_max, written without a division.
         suspect = ~(0.125 * frobenius2 * frobenius2 <= self.condition_max * np.abs(det))
@@ -305,11 +339,17 @@ class Par4Kinematics:
     @staticmethod
     def _jx_det(lx, ly, lz, k0, k1):
         """det J_x (chain-first inputs) by its last column, which is (k0, k1, 0, 0)."""
-        def det3(a, b, c):
-            return (lx[a] * (ly[b] * lz[c] - lz[b] * ly[c])
-                    - ly[a] * (lx[b] * lz[c] - lz[b] * lx[c])
-                    + lz[a] * (lx[b] * ly[c] - ly[b] * lx[c]))
-        return -k0 * det3(1, 2, 3) + k1 * det3(0, 2, 3)
+        return Par4Kinematics._jx_det_parts(lx, ly, lz, k0, k1)[0]
+
+    @staticmethod
+    def _jx_det_parts(lx, ly, lz, k0, k1):
+        """det J_x and the components of l_2 x l_3 (chain-first inputs), which the dynamics reuses."""
+        # The two 3x3 minors det(l_a, l_2, l_3), a = 0, 1, share the 2x2 minors of rows 2 and 3.
+        yz = ly[2] * lz[3] - lz[2] * ly[3]
+        xz = lx[2] * lz[3] - lz[2] * lx[3]
+        xy = lx[2] * ly[3] - ly[2] * lx[3]
+        det_a = lx[:2] * yz - ly[:2] * xz + lz[:2] * xy
+        return -k0 * det_a[1] + k1 * det_a[0], (yz, -xz, xy)
 
     def _inverse_scalar(self, x: float, y: float, z: float, phi: float):
         """One pose in plain floats (numpy's per-call overhead would dominate a single IK).

@@ -116,8 +116,10 @@ class MotionChecker:
             samples = trajectory.sample(self.period)
         breakdown = self.dynamics.torques(samples.X, samples.Xd, samples.Xdd)
         q, qd, qdd = breakdown.q, breakdown.qd, breakdown.qdd
-        # The torques come with q but not the singularity margin; the IK alone is cheap and gives it.
-        margin = np.asarray(self.kinematics.inverse(samples.X).margin, dtype=float)
+        # The torques' IK carries the singularity margin; a dynamics without it gets the IK redone.
+        margin = breakdown.margin if getattr(breakdown, "margin", None) is not None \
+            else self.kinematics.inverse(samples.X).margin
+        margin = np.asarray(margin, dtype=float)
         plan = JointPlan(trajectory, samples, q, qd, qdd, breakdown.total, margin, self.torque_limits)
         codes = np.asarray(breakdown.code)
         bad = np.flatnonzero(codes != int(Code.SUCCESS))

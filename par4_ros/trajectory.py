@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass, field, replace
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Sequence
 
 import numpy as np
@@ -70,6 +70,8 @@ class ToolLimits:
     per_axis: bool = False
 
     def validate(self) -> "ToolLimits":
+        if self.__dict__.get("_valid"):  # frozen: once checked, always valid (every planner call checks)
+            return self
         for name in ("max_speed", "max_acceleration", "max_jerk", "max_yaw_rate",
                      "max_yaw_acceleration", "max_yaw_jerk"):
             value = getattr(self, name)
@@ -77,6 +79,7 @@ class ToolLimits:
                 raise PlanningError(Code.INVALID_INPUT, f"limits.{name}: must be a finite number, got {value!r}")
             if value <= 0:
                 raise PlanningError(Code.INVALID_INPUT, f"limits.{name}: must be positive, got {value}")
+        object.__setattr__(self, "_valid", True)
         return self
 
     @property
@@ -103,7 +106,10 @@ class ToolLimits:
 
 @dataclass(frozen=True)
 class JerkSpline:
-    """One scalar axis: pieces starting at `starts` with initial p, v, a and constant jerk j."""
+    """One scalar axis: pieces starting at `starts` with initial p, v, a and constant jerk j.
+
+    Immutable, arrays included (evaluate() keeps a stacked copy of them).
+    """
 
     starts: np.ndarray
     p: np.ndarray
@@ -123,39 +129,60 @@ class JerkSpline:
         if profile.accel.duration > 0:
             raise PlanningError(Code.PLANNING_FAILED, "ruckig returned a final acceleration sub-profile, "
                                 "which this planner does not use")
-        durations, p, v, a, j = [], [], [], [], []
+        # Each attribute read converts a whole C++ array: read every one once.
+        t_, p_, v_, a_, j_ = profile.t, profile.p, profile.v, profile.a, profile.j
+        keep = [k for k in range(7) if t_[k] > 0]
+        durations, p, v, a, j = ([values[k] for k in keep] for values in (t_, p_, v_, a_, j_))
         brake = profile.brake
         if brake.duration > 0:
-            for k in range(len(brake.t)):
-                if brake.t[k] > 0:
-                    durations.append(brake.t[k]); p.append(brake.p[k]); v.append(brake.v[k])
-                    a.append(brake.a[k]); j.append(brake.j[k])
-        for k in range(7):
-            if profile.t[k] > 0:
-                durations.append(profile.t[k]); p.append(profile.p[k]); v.append(profile.v[k])
-                a.append(profile.a[k]); j.append(profile.j[k])
+            b_t = brake.t
+            ahead = [k for k in range(len(b_t)) if b_t[k] > 0]
+            durations, p, v, a, j = ([values[k] for k in ahead] + rest for values, rest in
+                                     ((b_t, durations), (brake.p, p), (brake.v, v), (brake.a, a), (brake.j, j)))
         if not durations:  # already at the target: a zero-length hold
             return cls.hold(profile.pf, 0.0)
-        durations = np.asarray(durations, dtype=float)
-        starts = np.concatenate([[0.0], np.cumsum(durations)[:-1]])
-        return cls(starts, np.asarray(p, float), np.asarray(v, float), np.asarray(a, float),
-                   np.asarray(j, float), float(durations.sum()))
+        starts, elapsed = [], 0.0
+        for duration in durations:  # what np.cumsum gives: one addition after the other
+            starts.append(elapsed)
+            elapsed += duration
+        table = np.array([durations, starts, p, v, a, j], dtype=float)
+        durations = table[0]
+        return cls(table[1], table[2], table[3], table[4], table[5], float(durations.sum()))
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Position, velocity, acceleration, jerk at times t (clamped to [0, duration]; held after)."""
-        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
-        k = np.searchsorted(self.starts, t, side="right") - 1
-        k = np.clip(k, 0, len(self.starts) - 1)
-        tau = t - self.starts[k]
-        p0, v0, a0, j = self.p[k], self.v[k], self.a[k], self.j[k]
-        pos = p0 + tau * (v0 + tau * (a0 / 2 + tau * j / 6))
-        vel = v0 + tau * (a0 + tau * j / 2)
-        acc = a0 + tau * j
-        return pos, vel, acc, j.copy()
+        # ufuncs rather than np.clip, one gather from the piece table, tau * j once: this runs for
+        # every sampled segment, where numpy's per-call cost outweighs the work on a few hundred samples.
+        t = np.minimum(np.maximum(np.asarray(t, dtype=float), 0.0), self.duration)
+        if len(self.starts) == 1:  # holds and single pieces
+            p0, v0, a0, j0 = float(self.p[0]), float(self.v[0]), float(self.a[0]), float(self.j[0])
+            n = len(t)
+            if v0 == 0.0 and a0 == 0.0 and j0 == 0.0:  # a hold: what the polynomial gives, directly
+                return np.full(n, p0 + 0.0), np.zeros(n), np.zeros(n), np.zeros(n)
+            tau = t - self.starts[0]
+            j = np.full(n, j0)
+        else:
+            k = self.starts.searchsorted(t, side="right") - 1
+            np.maximum(k, 0, out=k)  # searchsorted never passes the last piece
+            start, p0, v0, a0, j = self._table[:, k]
+            tau = t - start
+        tj = tau * j
+        pos = p0 + tau * (v0 + tau * (a0 / 2 + tj / 6))
+        vel = v0 + tau * (a0 + tj / 2)
+        acc = a0 + tj
+        return pos, vel, acc, j
+
+    @cached_property
+    def _table(self) -> np.ndarray:
+        """(5, pieces): starts, p, v, a, j, for one gather per evaluation."""
+        return np.stack([self.starts, self.p, self.v, self.a, self.j])
 
     def end_state(self) -> tuple[float, float, float]:
-        p, v, a, _ = self.evaluate(np.array([self.duration]))
-        return float(p[0]), float(v[0]), float(a[0])
+        """evaluate() at the duration, in plain floats (the same arithmetic, without array overhead)."""
+        k = max(int(self.starts.searchsorted(self.duration, side="right")) - 1, 0)
+        tau = self.duration - float(self.starts[k])
+        p0, v0, a0, j = float(self.p[k]), float(self.v[k]), float(self.a[k]), float(self.j[k])
+        return p0 + tau * (v0 + tau * (a0 / 2 + tau * j / 6)), v0 + tau * (a0 + tau * j / 2), a0 + tau * j
 
     def then(self, other: "JerkSpline") -> "JerkSpline":
         """This spline followed by other (other's own initial state is used from the junction on)."""
@@ -203,10 +230,32 @@ class JerkSpline:
 
 
 def chain(*splines: JerkSpline) -> JerkSpline:
-    out = splines[0]
+    """The splines one after another, concatenated once.
+
+    A part that starts within END_TOLERANCE of where the previous one ended (ruckig's end states miss
+    their targets by ~1e-11) is shifted onto it: the position stays continuous at every seam, which a
+    finite-difference jerk would otherwise show as a spike.
+    """
+    parts, offsets, duration = [splines[0]], [0.0], splines[0].duration
     for spline in splines[1:]:
-        out = out.then(spline)
-    return out
+        if spline.duration <= 0:
+            continue
+        if duration <= 0:
+            parts, offsets, duration = [spline], [0.0], spline.duration
+            continue
+        seam = parts[-1].end_state()[0] - float(spline.p[0])
+        if 0.0 < abs(seam) <= END_TOLERANCE:
+            spline = _offset(spline, seam)
+        parts.append(spline)
+        offsets.append(duration)
+        duration = duration + spline.duration
+    if len(parts) == 1:
+        return parts[0]
+    return JerkSpline(np.concatenate([parts[0].starts] + [part.starts + offset for part, offset
+                                                          in zip(parts[1:], offsets[1:])]),
+                      np.concatenate([part.p for part in parts]), np.concatenate([part.v for part in parts]),
+                      np.concatenate([part.a for part in parts]), np.concatenate([part.j for part in parts]),
+                      duration)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -230,58 +279,94 @@ def _snap(values: Sequence[float], limits: Sequence[float] | None = None) -> lis
 
 def ruckig_profiles(current: np.ndarray, target: np.ndarray, limits: np.ndarray,
                     minimum_duration: float | None = None, velocity_control: bool = False,
-                    synchronization=ruckig.Synchronization.Time) -> list[JerkSpline]:
+                    synchronization=ruckig.Synchronization.Time, independent: bool = False) -> list[JerkSpline]:
     """State-to-state ruckig for n DoFs: current/target (n, 3) = p, v, a; limits (n, 3) = v, a, j.
 
-    Returns one spline per DoF, all of the same duration. Errors become PlanningError with a code.
+    Returns one spline per DoF, all of the same duration; with `independent`, each DoF's own
+    time-optimal profile instead (unsynchronised, each its own duration: the same profiles as n
+    separate 1-DoF calls, in one call). Errors become PlanningError with a code.
     """
-    current = np.atleast_2d(np.asarray(current, dtype=float))
-    target = np.atleast_2d(np.asarray(target, dtype=float))
-    limits = np.atleast_2d(np.asarray(limits, dtype=float))
-    dofs = current.shape[0]
-    if not (np.all(np.isfinite(limits)) and np.all(limits > 0)):
-        raise PlanningError(Code.INVALID_INPUT, f"limits must be positive and finite, got {limits.tolist()}")
-    inp = ruckig.InputParameter(dofs)
-    inp.current_position = _snap(current[:, 0])
-    inp.current_velocity = _snap(current[:, 1], limits[:, 0])
-    inp.current_acceleration = _snap(current[:, 2], limits[:, 1])
-    inp.target_velocity = _snap(target[:, 1], limits[:, 0])
-    inp.target_acceleration = _snap(target[:, 2], limits[:, 1])
+    if independent:
+        synchronization, minimum_duration = ruckig.Synchronization.No, None
+    # Plain lists from here: these calls are a few DoFs each, where numpy's per-call cost dominates.
+    current = _rows(current)
+    target = _rows(target)
+    limits = _rows(limits)
+    dofs = len(current)
+    if not all(math.isfinite(x) and x > 0 for row in limits for x in row):
+        raise PlanningError(Code.INVALID_INPUT, f"limits must be positive and finite, got {limits}")
+    current_columns, target_columns, limit_columns = (list(zip(*rows)) for rows in (current, target, limits))
+    otg, inp, trajectory = _ruckig_for(dofs)
+    inp.current_position = _snap(current_columns[0])
+    inp.current_velocity = _snap(current_columns[1], limit_columns[0])
+    inp.current_acceleration = _snap(current_columns[2], limit_columns[1])
+    inp.target_velocity = _snap(target_columns[1], limit_columns[0])
+    inp.target_acceleration = _snap(target_columns[2], limit_columns[1])
     if velocity_control:
         inp.control_interface = ruckig.ControlInterface.Velocity
+        inp.target_position = [0.0] * dofs  # unused; as a fresh input has it
     else:
-        inp.target_position = _snap(target[:, 0])
-    inp.max_velocity = limits[:, 0].tolist()
-    inp.max_acceleration = limits[:, 1].tolist()
-    inp.max_jerk = limits[:, 2].tolist()
+        inp.control_interface = ruckig.ControlInterface.Position
+        inp.target_position = _snap(target_columns[0])
+    inp.max_velocity = list(limit_columns[0])
+    inp.max_acceleration = list(limit_columns[1])
+    inp.max_jerk = list(limit_columns[2])
     inp.synchronization = synchronization
-    if minimum_duration is not None and minimum_duration > 0:
-        inp.minimum_duration = float(minimum_duration)
-    trajectory = ruckig.Trajectory(dofs)
+    inp.minimum_duration = float(minimum_duration) if minimum_duration is not None and minimum_duration > 0 \
+        else None
     try:
-        result = ruckig.Ruckig(dofs).calculate(inp, trajectory)
+        result = otg.calculate(inp, trajectory)
     except ruckig.RuckigError as error:
         raise PlanningError(Code.PLANNING_FAILED, f"ruckig rejected the input: {str(error).strip()}") from error
     if result not in (ruckig.Result.Working, ruckig.Result.Finished):
         raise PlanningError(Code.PLANNING_FAILED, f"ruckig failed: {result.name}")
-    if not math.isfinite(trajectory.duration):
+    duration = trajectory.duration
+    if not math.isfinite(duration):
         raise PlanningError(Code.PLANNING_FAILED, "ruckig returned a non-finite duration")
-    splines = [JerkSpline.from_profile(trajectory.profiles[0][k]) for k in range(dofs)]
+    profiles = trajectory.profiles[0]
+    splines = [JerkSpline.from_profile(profiles[k]) for k in range(dofs)]
+    durations = list(trajectory.independent_min_durations) if independent else [duration] * dofs
+    first_checked = 1 if velocity_control else 0
     for k, spline in enumerate(splines):
-        # All DoFs end together; a DoF that finished early holds its final state.
-        if spline.duration < trajectory.duration:
-            p, v, a = spline.end_state()
-            tail = JerkSpline(np.zeros(1), np.array([p]), np.array([v]), np.array([a]), np.zeros(1),
-                              trajectory.duration - spline.duration)
+        # All DoFs end together (or, independent, at their own duration); a DoF whose pieces end
+        # early holds its final state.
+        end = spline.end_state()
+        if spline.duration < durations[k]:
+            tail = JerkSpline(np.zeros(1), np.array([end[0]]), np.array([end[1]]), np.array([end[2]]),
+                              np.zeros(1), durations[k] - spline.duration)
             splines[k] = spline.then(tail)
-        end = np.array(splines[k].end_state())
-        goal = target[k].copy()
-        check = slice(1, 3) if velocity_control else slice(0, 3)
-        scale = np.maximum(1.0, np.abs(goal[check]))
-        if np.any(np.abs(end[check] - goal[check]) > END_TOLERANCE * scale * 10):
+            end = splines[k].end_state()
+        goal = target[k]
+        if any(abs(end[i] - goal[i]) > END_TOLERANCE * max(1.0, abs(goal[i])) * 10 for i in range(first_checked, 3)):
             raise PlanningError(Code.PLANNING_FAILED,
-                                f"ruckig end state {end.tolist()} misses the target {goal.tolist()} (DoF {k})")
+                                f"ruckig end state {list(end)} misses the target {goal} (DoF {k})")
     return splines
+
+
+def _rows(values) -> list[list[float]]:
+    """(n, 3) or (3,) array-like as n lists of 3 floats (np.atleast_2d, as lists)."""
+    rows = np.asarray(values, dtype=float)
+    if rows.ndim < 2:
+        rows = rows.reshape(1, -1)
+    return rows.tolist()
+
+
+class _RuckigPool(threading.local):
+    """One ruckig calculator, input and trajectory per DoF count and thread: building them costs more
+    than a 1-DoF calculation, and calculate() depends on nothing but its input."""
+
+    def __init__(self):
+        self.by_dofs: dict[int, tuple] = {}
+
+
+_pool = _RuckigPool()
+
+
+def _ruckig_for(dofs: int) -> tuple:
+    objects = _pool.by_dofs.get(dofs)
+    if objects is None:
+        objects = _pool.by_dofs[dofs] = (ruckig.Ruckig(dofs), ruckig.InputParameter(dofs), ruckig.Trajectory(dofs))
+    return objects
 
 
 # --------------------------------------------------------------------------------------------------
@@ -307,18 +392,19 @@ class Segment:
     def duration(self) -> float:
         return self.s_h.duration
 
-    def evaluate(self, t: np.ndarray) -> np.ndarray:
-        """(4, N, 4): derivative order 0..3 by sample by (x, y, z, phi)."""
-        h = self.s_h.evaluate(t)
-        v = self.s_v.evaluate(t)
-        f = self.phi.evaluate(t)
-        out = np.empty((4, len(t), 4))
-        for order in range(4):
-            xyz = h[order][:, None] * self.u_h + v[order][:, None] * self.u_v
-            if order == 0:
-                xyz = xyz + self.origin
-            out[order, :, :3] = xyz
-            out[order, :, 3] = f[order]
+    def evaluate(self, t: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """(4, N, 4): derivative order 0..3 by sample by (x, y, z, phi); written into `out` if given."""
+        if out is None:
+            out = np.empty((4, len(t), 4))
+        return self._assemble(self.s_h.evaluate(t), self.s_v.evaluate(t), self.phi.evaluate(t), out)
+
+    def _assemble(self, h, v, phi, out: np.ndarray) -> np.ndarray:
+        """out (4, N, 4) from the evaluated splines (each 4 arrays: value and 3 derivatives)."""
+        h, v = np.array(h), np.array(v)
+        for axis in range(3):  # per axis: cheaper than broadcasting into the strided (4, N, 3) view
+            out[:, :, axis] = h * self.u_h[axis] + v * self.u_v[axis]
+        out[0, :, :3] += self.origin
+        out[:, :, 3] = phi
         return out
 
 
@@ -350,9 +436,39 @@ class CartesianTrajectory:
         self.duration = float(durations.sum())
 
     def evaluate(self, t: np.ndarray) -> np.ndarray:
-        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
-        k = np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.segments) - 1)
+        t = np.minimum(np.maximum(np.asarray(t, dtype=float), 0.0), self.duration)
+        k = self.starts.searchsorted(t, side="right") - 1
+        np.maximum(k, 0, out=k)
+        if len(self.segments) == 1:
+            return self.segments[0].evaluate(t - self.starts[0])
         out = np.empty((4, len(t), 4))
+        if len(t) and (k[1:] >= k[:-1]).all():  # times in order (sampling): each segment is one slice
+            edges = k.searchsorted(np.arange(len(self.segments) + 1)).tolist()
+            used = [index for index in range(len(self.segments)) if edges[index] < edges[index + 1]]
+            local = {index: t[edges[index]:edges[index + 1]] - self.starts[index] for index in used}
+            # A cycle's two arches share their (cached) s and z splines: one evaluation each, over the
+            # local times of every segment that uses it.
+            values = {index: {} for index in used}
+            for name in ("s_h", "s_v", "phi"):
+                users: dict[int, list[int]] = {}
+                for index in used:
+                    users.setdefault(id(getattr(self.segments[index], name)), []).append(index)
+                for indices in users.values():
+                    spline = getattr(self.segments[indices[0]], name)
+                    if len(indices) == 1:
+                        values[indices[0]][name] = spline.evaluate(local[indices[0]])
+                        continue
+                    joint = spline.evaluate(np.concatenate([local[index] for index in indices]))
+                    start = 0
+                    for index in indices:
+                        stop = start + len(local[index])
+                        values[index][name] = tuple(column[start:stop] for column in joint)
+                        start = stop
+            for index in used:
+                found = values[index]
+                self.segments[index]._assemble(found["s_h"], found["s_v"], found["phi"],
+                                               out[:, edges[index]:edges[index + 1]])
+            return out
         for index in np.unique(k):
             mask = k == index
             out[:, mask] = self.segments[index].evaluate(t[mask] - self.starts[index])
@@ -412,7 +528,7 @@ def as_pose(pose, name: str = "pose") -> np.ndarray:
         raise PlanningError(Code.INVALID_INPUT, f"{name}: expected 4 numbers (x, y, z, phi)") from error
     if array.shape != (4,):
         raise PlanningError(Code.INVALID_INPUT, f"{name}: expected 4 numbers (x, y, z, phi), got {array.size}")
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array).all():
         raise PlanningError(Code.INVALID_INPUT, f"{name}: contains NaN or infinity: {array.tolist()}")
     return array
 
@@ -472,68 +588,125 @@ def _reach_speed(distance: float, acceleration: float, jerk: float, final_accele
     return profile(a_p, 0.0)[0], a_f
 
 
-class _QuickRuckig(threading.local):
-    """Reusable 1-DoF ruckig for duration-only queries, the inner loop of the arch search (per thread)."""
+class _ArchPhases:
+    """The 1-DoF ruckig calculations of one arch search (duration-only queries, its inner loop).
 
-    def __init__(self):
-        self.inp = ruckig.InputParameter(1)
-        self.trajectory = ruckig.Trajectory(1)
-        self.otg = ruckig.Ruckig(1)
+    One input per kind of phase keeps the values that stay fixed during the search (the distances,
+    the rest states, the tool's limits), so each query sets only what changes: building inputs costs
+    more than a 1-DoF calculation, and calculate() depends on nothing but its input. Made per search,
+    so it is never shared between threads. Every query answers None when ruckig finds no profile.
+    """
 
-    def solve(self, current, target, limits) -> tuple[float, float, float] | None:
-        """(duration, min position, max position), or None if ruckig finds no profile."""
-        inp = self.inp
-        inp.current_position, inp.current_velocity, inp.current_acceleration = ([float(x)] for x in current)
-        inp.target_position, inp.target_velocity, inp.target_acceleration = ([float(x)] for x in target)
-        inp.max_velocity, inp.max_acceleration, inp.max_jerk = ([float(x)] for x in limits)
+    def __init__(self, rise: float, fall: float, top: float, distance: float, trans: tuple):
+        self.otg, self.trajectory = ruckig.Ruckig(1), ruckig.Trajectory(1)
+
+        def make(current, target, limits=None):
+            inp = ruckig.InputParameter(1)
+            inp.current_position, inp.current_velocity, inp.current_acceleration = ([x] for x in current)
+            inp.target_position, inp.target_velocity, inp.target_acceleration = ([x] for x in target)
+            if limits is not None:
+                inp.max_velocity, inp.max_acceleration, inp.max_jerk = ([x] for x in limits)
+            return inp
+
+        self.horizontal = make((0.0, 0.0, 0.0), (distance, 0.0, 0.0))
+        self.up_over = make((0.0, 0.0, 0.0), (top, 0.0, 0.0))          # from the upward crossing
+        self.over_down = make((0.0, 0.0, 0.0), (-top, 0.0, 0.0))       # to the downward crossing
+        self.rise = make((0.0, 0.0, 0.0), (rise, 0.0, 0.0), trans)     # start to the upward crossing
+        self.fall = make((0.0, 0.0, 0.0), (-fall, 0.0, 0.0), trans)    # downward crossing to the end
+        self.outer: dict = {}  # rise/fall durations: they repeat whenever the crossing state does
+
+    def _calculate(self, inp):
         try:
             result = self.otg.calculate(inp, self.trajectory)
         except ruckig.RuckigError:
             return None
-        if result not in (ruckig.Result.Working, ruckig.Result.Finished):
+        if result is not ruckig.Result.Working and result is not ruckig.Result.Finished:
             return None
-        extrema = self.trajectory.position_extrema[0]
-        return self.trajectory.duration, extrema.min, extrema.max
+        return self.trajectory
+
+    def horizontal_time(self, limits: tuple) -> float | None:
+        inp = self.horizontal
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = [limits[0]], [limits[1]], [limits[2]]
+        trajectory = self._calculate(inp)
+        return None if trajectory is None else trajectory.duration
+
+    def over_the_top(self, upward: bool, speed: float, accel: float, limits: tuple):
+        """(duration, highest position) from the upward crossing (speed, accel) to rest at the top, or
+        from rest at the top to the downward crossing (-speed, accel); positions relative to the start."""
+        if upward:
+            inp = self.up_over
+            inp.current_velocity, inp.current_acceleration = [speed], [accel]
+        else:
+            inp = self.over_down
+            inp.target_velocity, inp.target_acceleration = [-speed], [accel]
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = [limits[0]], [limits[1]], [limits[2]]
+        trajectory = self._calculate(inp)
+        if trajectory is None:
+            return None
+        return trajectory.duration, trajectory.position_extrema[0].max
+
+    def outer_time(self, upward: bool, speed: float, accel: float) -> float | None:
+        """Duration of the vertical phase at the tool's limits: start to the upward crossing (speed,
+        accel), or the downward crossing (-speed, accel) to the end."""
+        key = (upward, speed, accel)
+        if key in self.outer:
+            return self.outer[key]
+        if upward:
+            inp = self.rise
+            inp.target_velocity, inp.target_acceleration = [speed], [accel]
+        else:
+            inp = self.fall
+            inp.current_velocity, inp.current_acceleration = [-speed], [accel]
+        trajectory = self._calculate(inp)
+        duration = self.outer[key] = None if trajectory is None else trajectory.duration
+        return duration
 
 
-_quick = _QuickRuckig()
-
-
-def _crossings(rise: float, fall: float, top: float, trans: np.ndarray, z_limits: np.ndarray,
-               use_acceleration: bool):
+def _crossings(rise: float, fall: float, top: float, trans: tuple, z_limits: tuple, use_acceleration: bool,
+               phases: _ArchPhases):
     """States of z at the two clearance crossings and the durations of the four z phases.
 
     Crossing upwards at (v_up, a_up) and downwards at (-v_down, a_down): as fast as the distance to the
     clearance allows, within the phase-2 vertical budget, optionally still accelerating (which saves
     the jerk ramp to zero). None if no such profile stays below the top of the arch.
+    trans and z_limits are (v, a, j).
     """
     v, a, j = trans
-    a_cross = z_limits[1] if use_acceleration else 0.0
-    v_cap = min(z_limits[0], v)
+    z_v, z_a, z_j = z_limits
+    a_cross = z_a if use_acceleration else 0.0
+    v_cap = min(z_v, v)
     states = []
     for distance in (rise, fall):
+        if states and distance == rise:  # symmetric arch: the same crossing state
+            states.append(states[0])
+            continue
         speed, accel = _reach_speed(distance, a, j, a_cross)
         if speed >= v_cap:  # the speed limit binds: cross at it (or as fast as reachable), not accelerating
             speed, accel = min(v_cap, _reach_speed(distance, a, j)[0]), 0.0
         if not use_acceleration:
             # time-reversed throttle profile: from (speed, 0) the tool stops within `top` at z_limits
-            speed = min(speed, _reach_speed(top, z_limits[1], z_limits[2])[0])
+            speed = min(speed, _reach_speed(top, z_a, z_j)[0])
         speed *= 1 - 1e-9  # strictly inside the limits
         # a crossing that still accelerates must not carry the speed past the limit
-        if speed + accel**2 / (2 * z_limits[2]) >= v_cap:
+        if speed + accel**2 / (2 * z_j) >= v_cap:
             return None
         states.append((speed, accel))
     (v_up, a_up), (v_down, a_down) = states
-    phases = [_quick.solve((0, 0, 0), (rise, v_up, a_up), trans),
-              _quick.solve((0, v_up, a_up), (top, 0, 0), z_limits),
-              _quick.solve((0, 0, 0), (-top, -v_down, a_down), z_limits),
-              _quick.solve((0, -v_down, a_down), (-fall, 0, 0), trans)]
-    if any(phase is None for phase in phases):
+    # Over the top first: the arch must not rise above its lift height (ruckig's community edition
+    # ignores position limits), and when it does, the two outer phases are not needed.
+    over_up = phases.over_the_top(True, v_up, a_up, z_limits)
+    if over_up is None or over_up[1] > top * (1 + 1e-9):
         return None
-    # the arch must not rise above its lift height (ruckig's community edition ignores position limits)
-    if phases[1][2] > top * (1 + 1e-9) or phases[2][2] > 1e-9 * max(top, 1e-3):
+    over_down = phases.over_the_top(False, v_down, a_down, z_limits)
+    if over_down is None or over_down[1] > 1e-9 * max(top, 1e-3):
         return None
-    return (v_up, a_up, v_down, a_down), tuple(phase[0] for phase in phases)
+    t1 = phases.outer_time(True, v_up, a_up)
+    if t1 is None:
+        return None
+    t3 = phases.outer_time(False, v_down, a_down)
+    if t3 is None:
+        return None
+    return (v_up, a_up, v_down, a_down), (t1, over_up[0], over_down[0], t3)
 
 
 @dataclass(frozen=True)
@@ -547,35 +720,38 @@ class _ArchChoice:
 
 
 def _arch_choice(rise: float, fall: float, top: float, distance: float, yaw_time: float,
-                 trans: np.ndarray, horizontal_scale: float, split: float | None) -> _ArchChoice | None:
+                 trans: tuple, horizontal_scale: float, split: float | None,
+                 phases: _ArchPhases) -> _ArchChoice | None:
+    v, a, j = trans
     if split is None:
-        z_limits, s_limits = trans.copy(), trans * horizontal_scale
+        z_limits, s_limits = (v, a, j), (v * horizontal_scale, a * horizontal_scale, j * horizontal_scale)
     else:
-        z_limits, s_limits = trans * split, trans * math.sqrt(max(0.0, 1.0 - split * split))
+        share = math.sqrt(max(0.0, 1.0 - split * split))
+        z_limits, s_limits = (v * split, a * split, j * split), (v * share, a * share, j * share)
     s_time = 0.0
     if distance > 0:
-        found = _quick.solve((0, 0, 0), (distance, 0, 0), s_limits)
-        if found is None:
+        s_time = phases.horizontal_time(s_limits)
+        if s_time is None:
             return None
-        s_time = found[0]
     # Crossing while still accelerating saves the jerk ramp to zero and was never slower in a sweep of
     # limits and clearances; the non-accelerating crossing is the fallback when it does not fit.
     for use_acceleration in (True, False):
-        vertical = _crossings(rise, fall, top, trans, z_limits, use_acceleration)
+        vertical = _crossings(rise, fall, top, trans, z_limits, use_acceleration, phases)
         if vertical is not None:
             crossing, (t1, t2a, t2b, t3) = vertical
             total = t1 + max(t2a + t2b, s_time, yaw_time) + t3
             return _ArchChoice(total, 1.0 if split is None else split, use_acceleration, crossing,
-                               tuple(z_limits), tuple(s_limits))
+                               z_limits, s_limits)
     return None
 
 
 @lru_cache(maxsize=256)
 def _best_arch(rise: float, fall: float, top: float, distance: float, yaw_time: float,
                trans: tuple, horizontal_scale: float, per_axis: bool) -> _ArchChoice:
-    trans_a = np.array(trans)
+    trans = tuple(float(x) for x in trans)
+    phases = _ArchPhases(rise, fall, top, distance, trans)
     if per_axis:
-        best = _arch_choice(rise, fall, top, distance, yaw_time, trans_a, horizontal_scale, None)
+        best = _arch_choice(rise, fall, top, distance, yaw_time, trans, horizontal_scale, None, phases)
         if best is None:
             raise PlanningError(Code.PLANNING_FAILED, "no arch stays within the lift height at these limits")
         return best
@@ -585,10 +761,10 @@ def _best_arch(rise: float, fall: float, top: float, distance: float, yaw_time: 
 
     def total(k: float) -> float:
         if k not in choices:
-            choices[k] = _arch_choice(rise, fall, top, distance, yaw_time, trans_a, 1.0, k)
+            choices[k] = _arch_choice(rise, fall, top, distance, yaw_time, trans, 1.0, k, phases)
         return math.inf if choices[k] is None else choices[k].total
 
-    grid = np.linspace(0.05, 0.95, 8)
+    grid = np.linspace(0.05, 0.95, 8).tolist()
     k0 = float(min(grid, key=total))
     if math.isinf(total(k0)):
         raise PlanningError(Code.PLANNING_FAILED, "no arch stays within the lift height at these limits")
@@ -656,8 +832,8 @@ def _arch_relative(rise: float, fall: float, top: float, distance: float, yaw_ch
     if per_axis:
         # Each axis within its own limits: z makes one time-optimal profile up to the top and one down,
         # and the horizontal move fills the time between the two clearance crossings.
-        up, = ruckig_profiles([[0, 0, 0]], [[rise + top, 0, 0]], [trans_a])
-        down, = ruckig_profiles([[rise + top, 0, 0]], [[rise - fall, 0, 0]], [trans_a])
+        up, down = ruckig_profiles([[0, 0, 0], [rise + top, 0, 0]], [[rise + top, 0, 0], [rise - fall, 0, 0]],
+                                   [trans_a, trans_a], independent=True)
         z1, z2a = up.split(up.first_time_at(rise))
         z2b, z3 = down.split(down.first_time_at(rise, descending=True))
         s_limits = trans_a * horizontal_scale
@@ -666,16 +842,22 @@ def _arch_relative(rise: float, fall: float, top: float, distance: float, yaw_ch
         best = _best_arch(rise, fall, top, distance, yaw_time, trans, horizontal_scale, per_axis)
         v_up, a_up, v_down, a_down = best.crossing
         z_limits = np.array(best.z_limits)
-        z1, = ruckig_profiles([[0, 0, 0]], [[rise, v_up, a_up]], [trans_a])
-        z2a, = ruckig_profiles([[rise, v_up, a_up]], [[rise + top, 0, 0]], [z_limits])
-        z2b, = ruckig_profiles([[rise + top, 0, 0]], [[rise, -v_down, a_down]], [z_limits])
-        z3, = ruckig_profiles([[rise, -v_down, a_down]], [[rise - fall, 0, 0]], [trans_a])
         s_limits = np.array(best.s_limits)
+        # The four z phases and the horizontal move in one ruckig call (each DoF on its own).
+        current = [[0, 0, 0], [rise, v_up, a_up], [rise + top, 0, 0], [rise, -v_down, a_down]]
+        target = [[rise, v_up, a_up], [rise + top, 0, 0], [rise, -v_down, a_down], [rise - fall, 0, 0]]
+        limits = [trans_a, z_limits, z_limits, trans_a]
+        if distance > 0:
+            current, target, limits = current + [[0, 0, 0]], target + [[distance, 0, 0]], limits + [s_limits]
+        z1, z2a, z2b, z3, *horizontal = ruckig_profiles(current, target, limits, independent=True)
         share, accelerating = best.vertical_share, best.use_acceleration
     window = max(z2a.duration + z2b.duration, yaw_time)
     s_spline = None
     if distance > 0:
-        s_spline, = ruckig_profiles([[0, 0, 0]], [[distance, 0, 0]], [s_limits])
+        if per_axis:
+            s_spline, = ruckig_profiles([[0, 0, 0]], [[distance, 0, 0]], [s_limits])
+        else:
+            s_spline, = horizontal
         window = max(window, s_spline.duration)
     t1, t2 = z1.duration, z1.duration + window
     # z rests at the top if the horizontal move takes longer than going over the top.

@@ -494,3 +494,33 @@ def test_joint_limit_poses_keep_their_code_and_singular_jacobians_give_no_torque
     assert result.valid.tolist() == [True, False, True] and np.all(np.isnan(result.total[1]))
     np.testing.assert_allclose(result.total[[0, 2]], dynamics.torques(X[[0, 2]], np.ones((2, 4)),
                                                                      np.ones((2, 4))).total, rtol=1e-12)
+
+
+def test_one_pass_torques_match_the_public_kinematics_path():
+    # Par4Dynamics builds J_x, J_q, qd, qdd and J_x^-T F from the IK's own intermediates in one pass;
+    # a kinematics subclass takes the general path through inverse(), jacobians(), joint_accelerations()
+    # and np.linalg.solve. Both must agree sample by sample, codes, NaN rows and margins included.
+    class PublicOnly(Par4Kinematics):
+        pass
+
+    rng = np.random.default_rng(7)
+    n = 4000
+    X = np.column_stack([rng.uniform(-0.6, 0.6, n), rng.uniform(-0.6, 0.6, n), rng.uniform(-1.25, -0.5, n),
+                         rng.uniform(-3.5, 3.5, n)])
+    Xd, Xdd = rng.normal(0.0, 2.0, (n, 4)), rng.normal(0.0, 100.0, (n, 4))
+    X[3, 2], Xd[5, 1], Xdd[8] = np.nan, np.inf, 1e300
+    fused, general = Par4Dynamics.load(), Par4Dynamics(MODEL, Par4Dynamics.load().params, PublicOnly(MODEL))
+    one, other = fused.torques(X, Xd, Xdd), general.torques(X, Xd, Xdd)
+    assert one.code.tolist() == other.code.tolist() and one.valid.tolist() == other.valid.tolist()
+    assert 500 < one.valid.sum() < n and set(one.code.tolist()) >= {Code.SUCCESS, Code.UNREACHABLE,
+                                                                    Code.JOINT_LIMITS, Code.INVALID_INPUT}
+    arrays = [("total", one.total, other.total), ("static", one.static, other.static), ("q", one.q, other.q),
+              ("qd", one.qd, other.qd), ("qdd", one.qdd, other.qdd)]
+    arrays += [(name, one.contributions[name], other.contributions[name]) for name in CONTRIBUTIONS]
+    for name, a, b in arrays:
+        assert np.array_equal(np.isnan(a), np.isnan(b)), name
+        np.testing.assert_allclose(a[one.valid], b[one.valid], rtol=1e-11, atol=1e-11, err_msg=name)
+    np.testing.assert_array_equal(one.margin, KIN.inverse(X).margin)
+    # blocks: a long input is computed in pieces, with the same result as one call per sample range
+    long = Par4Dynamics.load().torques(np.tile(X, (3, 1)), np.tile(Xd, (3, 1)), np.tile(Xdd, (3, 1)))
+    np.testing.assert_array_equal(long.total[2 * n:], one.total)

@@ -4,11 +4,11 @@ import math
 import numpy as np
 import pytest
 import ruckig
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from par4_ros.codes import Code
-from par4_ros.trajectory import (CycleGeometry, JerkSpline, PlanningError, ToolLimits, plan_arch, plan_cycle,
-                                 plan_line, plan_move, plan_stop, ruckig_profiles)
+from par4_ros.trajectory import (CycleGeometry, JerkSpline, PlanningError, ToolLimits, _best_arch, chain, plan_arch,
+                                 plan_cycle, plan_line, plan_move, plan_stop, ruckig_profiles)
 
 SLOW = ToolLimits(2.5, 100.0, 20000.0)
 FAST = ToolLimits(3.8, 130.0, 20000.0)
@@ -137,6 +137,9 @@ def test_rotation_costs_no_time_while_it_fits_and_dwell_adds_exactly():
        yaw=st.floats(-1.5, 1.5), lift=st.floats(0.005, 0.08), share=st.floats(0.05, 1.0),
        speed=st.floats(0.5, 4.0), accel=st.floats(10.0, 150.0), jerk=st.floats(2000.0, 50000.0),
        per_axis=st.booleans())
+# a vertical-only arch whose ruckig phases met ~4e-11 m apart: a jerk spike before chain() closed the seams
+@example(dx=0.0, dy=0.0, dz=0.0, yaw=0.0, lift=0.08, share=0.75, speed=1.0, accel=10.0, jerk=2000.0,
+         per_axis=False)
 def test_random_pick_place_arches(dx, dy, dz, yaw, lift, share, speed, accel, jerk, per_axis):
     start = np.array([-dx / 2, -dy / 2, -0.88, -yaw / 2])
     end = np.array([dx / 2, dy / 2, -0.88 + dz, yaw / 2])
@@ -260,3 +263,65 @@ def test_stop_stays_on_the_path_and_comes_to_rest_jerk_limited():
     assert magnitudes(a).max() <= 2.5 * SLOW.max_acceleration
     # at the end of the plan it is at rest already: no stop needed
     assert plan_stop(cycle, cycle.duration) is None
+
+
+def test_independent_profiles_are_the_one_dof_profiles():
+    # One unsynchronised ruckig call for several moves gives exactly the profiles of one call per move.
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        limits = rng.uniform([0.5, 10.0, 1000.0], [5.0, 300.0, 100000.0], (4, 3))
+        current, target = np.zeros((4, 3)), np.zeros((4, 3))
+        target[:, 0] = rng.uniform(-0.3, 0.3, 4)
+        current[1, 1], target[2, 1] = 0.4 * limits[1, 0], -0.3 * limits[2, 0]
+        together = ruckig_profiles(current, target, limits, independent=True)
+        for k, spline in enumerate(together):
+            alone, = ruckig_profiles(current[k:k + 1], target[k:k + 1], limits[k:k + 1])
+            assert spline.duration == alone.duration
+            for name in ("starts", "p", "v", "a", "j"):
+                np.testing.assert_array_equal(getattr(spline, name), getattr(alone, name))
+        assert len({spline.duration for spline in together}) > 1  # not synchronised
+
+
+def test_spline_end_state_and_chain_match_the_general_evaluation():
+    first, second = ruckig_profiles([[0, 0.7, -20.0], [0.1, 0, 0]], [[0.05, 0, 0], [-0.2, 0.5, 10.0]],
+                                    [[1.0, 30.0, 3000.0], [2.0, 50.0, 5000.0]], independent=True)
+    for spline in (first, second):
+        p, v, a, _ = spline.evaluate(np.array([spline.duration]))
+        assert spline.end_state() == (p[0], v[0], a[0])
+    hold = JerkSpline.hold(0.05, 0.2)
+    chained = chain(first, JerkSpline.hold(0.0, 0.0), hold, second)
+    stepwise = first.then(hold).then(second)
+    assert chained.duration == stepwise.duration
+    t = np.linspace(-0.1, chained.duration + 0.1, 777)
+    for ours, theirs in zip(chained.evaluate(t), stepwise.evaluate(t)):
+        np.testing.assert_array_equal(ours, theirs)
+
+
+@pytest.mark.parametrize("limits", [SLOW, FAST, ToolLimits(1.0, 30.0, 5000.0), ToolLimits(6.0, 300.0, 100000.0)])
+@pytest.mark.parametrize("clearance", [0.003, 0.01, 0.025])
+def test_arch_search_durations_are_those_of_the_planned_arch(limits, clearance):
+    # The split search reuses one ruckig input per kind of phase; the arch it picks, planned afresh
+    # with full ruckig calls, must last exactly the time the search computed for it.
+    geometry = CycleGeometry.adept(clearance_height=clearance)
+    cycle = plan_cycle(geometry, limits)
+    for segment in cycle.segment_windows("arch"):
+        arch = segment[2]
+        rise = float(arch.info["z_clear"] - arch.info["start"][2])
+        fall = float(arch.info["z_clear"] - arch.info["end"][2])
+        top = float(arch.info["z_top"] - arch.info["z_clear"])
+        best = _best_arch(rise, fall, top, arch.info["distance"], 0.0, tuple(limits.translation()), 1.0, False)
+        assert best.vertical_share == arch.info["vertical_share"]
+        assert arch.duration == pytest.approx(best.total, rel=1e-12)
+
+
+def test_sampling_in_order_matches_sampling_out_of_order():
+    # In-order times take the per-segment slices (the two arches share their cached splines and
+    # are evaluated together); shuffled times take the per-sample masks. Both must agree exactly.
+    for rotation in (0.0, 1.0):
+        cycle = plan_cycle(CycleGeometry.adept(clearance_height=0.005, rotation=rotation, dwell_time=0.02), FAST)
+        assert (cycle.segments[0].s_v is cycle.segments[2].s_v) == (rotation == 0.0)
+        t = np.linspace(-0.01, cycle.duration + 0.01, 1001)
+        order = np.random.default_rng(1).permutation(len(t))
+        shuffled = np.empty_like(cycle.evaluate(t))
+        shuffled[:, order] = cycle.evaluate(t[order])
+        np.testing.assert_array_equal(cycle.evaluate(t), shuffled)
