@@ -301,7 +301,8 @@ def test_spline_end_state_and_chain_match_the_general_evaluation():
 @pytest.mark.parametrize("clearance", [0.003, 0.01, 0.025])
 def test_arch_search_durations_are_those_of_the_planned_arch(limits, clearance):
     # The split search reuses one ruckig input per kind of phase; the arch it picks, planned afresh
-    # with full ruckig calls, must last exactly the time the search computed for it.
+    # with full ruckig calls, lasts the time the search computed for its constant split, or less where
+    # the horizontal speed cap could be raised (never above the speed limit, never slower).
     geometry = CycleGeometry.adept(clearance_height=clearance)
     cycle = plan_cycle(geometry, limits)
     for segment in cycle.segment_windows("arch"):
@@ -311,7 +312,24 @@ def test_arch_search_durations_are_those_of_the_planned_arch(limits, clearance):
         top = float(arch.info["z_top"] - arch.info["z_clear"])
         best = _best_arch(rise, fall, top, arch.info["distance"], 0.0, tuple(limits.translation()), 1.0, False)
         assert best.vertical_share == arch.info["vertical_share"]
-        assert arch.duration == pytest.approx(best.total, rel=1e-12)
+        cap, constant_split_cap = arch.info["horizontal_limits"][0], best.s_limits[0]
+        assert constant_split_cap <= cap <= limits.max_speed
+        if cap == constant_split_cap:
+            assert arch.duration == pytest.approx(best.total, rel=1e-12)
+        else:
+            assert arch.duration < best.total
+
+
+@pytest.mark.parametrize("limits", [SLOW, FAST, ToolLimits(1.0, 30.0, 5000.0), ToolLimits(6.0, 300.0, 100000.0)])
+@pytest.mark.parametrize("clearance", [0.003, 0.01, 0.025])
+def test_raised_horizontal_speed_keeps_the_tool_point_speed_limit(limits, clearance):
+    # Analytic velocities every 10 us (not finite differences): the raised cap is fitted on a 20 us
+    # sampling with a 2e-6 relative margin, which must hold between those samples too.
+    cycle = plan_cycle(CycleGeometry.adept(clearance_height=clearance), limits)
+    samples = cycle.sample(1e-5)
+    assert magnitudes(samples.Xd[:, :3]).max() <= limits.max_speed * (1 + 1e-9)
+    assert magnitudes(samples.Xdd[:, :3]).max() <= limits.max_acceleration * (1 + 1e-9)
+    assert magnitudes(samples.Xddd[:, :3]).max() <= limits.max_jerk * (1 + 1e-9)
 
 
 def test_sampling_in_order_matches_sampling_out_of_order():
