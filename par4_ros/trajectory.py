@@ -853,31 +853,24 @@ def _arch_relative(rise: float, fall: float, top: float, distance: float, yaw_ch
             current, target, limits = current + [[0, 0, 0]], target + [[distance, 0, 0]], limits + [s_limits]
         z1, z2a, z2b, z3, *horizontal = ruckig_profiles(current, target, limits, independent=True)
         share, accelerating = best.vertical_share, best.use_acceleration
-    def assemble(s_spline):
-        window = max(z2a.duration + z2b.duration, yaw_time, s_spline.duration if s_spline else 0.0)
-        # z rests at the top if the horizontal move takes longer than going over the top.
-        z_rel = chain(z1, z2a, JerkSpline.hold(rise + top, window - z2a.duration - z2b.duration), z2b, z3)
-        total = z_rel.duration
-        if s_spline is not None:
-            s_rel = chain(JerkSpline.hold(0.0, z1.duration), _pad(s_spline, window),
-                          JerkSpline.hold(distance, total - z1.duration - window))
-        else:
-            s_rel = JerkSpline.hold(0.0, total)
-        return window, z_rel, s_rel
-
+    window = max(z2a.duration + z2b.duration, yaw_time)
     s_spline = None
     if distance > 0:
         if per_axis:
             s_spline, = ruckig_profiles([[0, 0, 0]], [[distance, 0, 0]], [s_limits])
         else:
             s_spline, = horizontal
-    window, z_rel, s_rel = assemble(s_spline)
-    if s_spline is not None and not per_axis:
-        s_limits, s_spline, window, z_rel, s_rel = _fit_horizontal_speed(
-            float(trans_a[0]), distance, tuple(s_limits), z1.duration, (z2a.duration, z2b.duration),
-            s_spline, assemble)
+            s_limits, s_spline = _fit_horizontal_speed(float(trans_a[0]), distance, tuple(s_limits), z2a, z2b,
+                                                       window, s_spline)
+        window = max(window, s_spline.duration)
     t1, t2 = z1.duration, z1.duration + window
+    # z rests at the top if the horizontal move takes longer than going over the top.
+    z_rel = chain(z1, z2a, JerkSpline.hold(rise + top, window - z2a.duration - z2b.duration), z2b, z3)
     total = z_rel.duration
+    if s_spline is not None:
+        s_rel = chain(JerkSpline.hold(0.0, t1), _pad(s_spline, window), JerkSpline.hold(distance, total - t2))
+    else:
+        s_rel = JerkSpline.hold(0.0, total)
     if yaw_spline is not None:
         lead = (window - yaw_spline.duration) / 2  # centred in the horizontal window
         phi_rel = chain(JerkSpline.hold(0.0, t1 + lead), yaw_spline,
@@ -897,54 +890,55 @@ def _arch_relative(rise: float, fall: float, top: float, distance: float, yaw_ch
     return s_rel, z_rel, phi_rel, info
 
 
-def _overlap_speed_peak(z_rel: JerkSpline, s_rel: JerkSpline, t1: float, window: float,
-                        z_times: tuple[float, float]) -> float:
-    """Peak tool-point speed where z and the horizontal move overlap (z over the top at the start and
-    the end of the window), sampled every 20 us: the speed's curvature (< |a|^2/|v| + |j|) keeps the
-    peak between samples within ~1e-6 m/s of the sampled one."""
-    t = np.concatenate([np.linspace(t1, t1 + z_times[0], max(2, int(z_times[0] / 2e-5))),
-                        np.linspace(t1 + window - z_times[1], t1 + window, max(2, int(z_times[1] / 2e-5)))])
-    vz, vs = z_rel.evaluate(t)[1], s_rel.evaluate(t)[1]
-    return float(np.sqrt(vz * vz + vs * vs).max())
-
-
-def _fit_horizontal_speed(v_max: float, distance: float, s_limits: tuple, t1: float,
-                          z_times: tuple[float, float], s_spline: JerkSpline, assemble):
+def _fit_horizontal_speed(v_max: float, distance: float, s_limits: tuple, z_up: JerkSpline,
+                          z_down: JerkSpline, min_window: float, s_spline: JerkSpline):
     """Raise the horizontal speed cap from the constant split's (safe by construction: z moves within
-    k_z v_max) towards v_max, as far as the tool-point speed stays within v_max where z still moves.
+    k_z v_max) towards v_max, as far as the tool-point speed stays within v_max where z still moves
+    (z_up at the start of the horizontal window, z_down at its end). Returns (s_limits, s_spline).
 
     The cruise is then at (nearly) the full speed, since z is at rest at the top by then. Regula falsi
-    on the sampled peak speed; never slower than the constant split, which it starts from.
+    on the peak speed sampled every 0.1 ms, whose error between samples is below
+    (|a|^2/|v| + |j|) dt^2 / 8 (~3e-5 m/s at 13 G); never slower than the constant split.
     """
-    target = v_max * (1.0 - 2e-6)  # below the limit by more than the sampling error of the peak
+    target = v_max * (1.0 - 2e-5)  # below the limit by more than the sampling error of the peak
     safe_cap, a_s, j_s = s_limits
+    if safe_cap >= v_max * (1.0 - 1e-9):
+        return s_limits, s_spline
+    tau_up = np.linspace(0.0, z_up.duration, max(2, int(z_up.duration / 1e-4) + 1))
+    tau_down = np.linspace(0.0, z_down.duration, max(2, int(z_down.duration / 1e-4) + 1))
+    vz_squared = np.concatenate([z_up.evaluate(tau_up)[1], z_down.evaluate(tau_down)[1]]) ** 2
+
+    def excess(spline: JerkSpline) -> float:
+        """Peak speed over the target; the horizontal move starts the window and ends within it."""
+        window = max(min_window, spline.duration)
+        vs = spline.evaluate(np.concatenate([tau_up, window - z_down.duration + tau_down]))[1]
+        return float(np.sqrt(vz_squared + vs * vs).max()) - target
 
     def build(cap: float):
         spline, = ruckig_profiles([[0, 0, 0]], [[distance, 0, 0]], [[cap, a_s, j_s]])
-        parts = assemble(spline)
-        return spline, parts, _overlap_speed_peak(parts[1], parts[2], t1, parts[0], z_times) - target, cap
+        return spline, excess(spline), cap
 
-    best = (s_spline, assemble(s_spline), -1.0, safe_cap)
-    if safe_cap < v_max * (1.0 - 1e-9):
-        lo, f_lo = safe_cap, min(_overlap_speed_peak(best[1][1], best[1][2], t1, best[1][0], z_times) - target,
-                                 -1e-12)
-        trial = build(v_max)
-        if trial[2] <= 0:
-            best = trial
-        else:
-            hi, f_hi = v_max, trial[2]
-            for _ in range(8):
-                cap = hi - f_hi * (hi - lo) / (f_hi - f_lo)
-                cap = min(max(cap, lo + 0.02 * (hi - lo)), hi - 0.02 * (hi - lo))  # both ends keep moving
-                trial = build(cap)
-                if trial[2] <= 0:
-                    lo, f_lo, best = cap, trial[2], trial
-                    if trial[2] > -1e-6 * v_max:
-                        break
-                else:
-                    hi, f_hi = cap, trial[2]
-    spline, (window, z_rel, s_rel), _, cap = best
-    return (cap, a_s, j_s), spline, window, z_rel, s_rel
+    # Secant iteration from v_max, first with slope 1 (the peak is reached cruising at the cap while z
+    # still moves, so it drops one for one with the cap): two or three ruckig calls, not a bisection.
+    best = (s_spline, -1.0, safe_cap)
+    previous = None
+    cap = v_max
+    for _ in range(6):
+        trial = build(cap)
+        if trial[1] <= 0:
+            best = max(best, trial, key=lambda candidate: candidate[2])
+            if trial[1] > -1e-4 * v_max:  # within 0.01 % of the speed: microseconds per arch
+                break
+        slope = 1.0
+        if previous is not None and previous[2] != cap:
+            slope = (trial[1] - previous[1]) / (cap - previous[2])
+            slope = slope if slope > 0.1 else 1.0  # the excess grows with the cap; else fall back
+        previous = trial
+        cap = cap - (trial[1] + 0.5e-4 * v_max) / slope  # aim halfway into the accepted band
+        if not safe_cap < cap < v_max:
+            break
+    spline, _, cap = best
+    return (cap, a_s, j_s), spline
 
 
 def _offset(spline: JerkSpline, delta: float) -> JerkSpline:

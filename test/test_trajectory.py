@@ -323,8 +323,8 @@ def test_arch_search_durations_are_those_of_the_planned_arch(limits, clearance):
 @pytest.mark.parametrize("limits", [SLOW, FAST, ToolLimits(1.0, 30.0, 5000.0), ToolLimits(6.0, 300.0, 100000.0)])
 @pytest.mark.parametrize("clearance", [0.003, 0.01, 0.025])
 def test_raised_horizontal_speed_keeps_the_tool_point_speed_limit(limits, clearance):
-    # Analytic velocities every 10 us (not finite differences): the raised cap is fitted on a 20 us
-    # sampling with a 2e-6 relative margin, which must hold between those samples too.
+    # Analytic velocities every 10 us (not finite differences): the raised cap is fitted on a 0.1 ms
+    # sampling with a 2e-5 relative margin, which must hold between those samples too.
     cycle = plan_cycle(CycleGeometry.adept(clearance_height=clearance), limits)
     samples = cycle.sample(1e-5)
     assert magnitudes(samples.Xd[:, :3]).max() <= limits.max_speed * (1 + 1e-9)
