@@ -1,4 +1,5 @@
 """The can_bridge node in-process with the real rclpy stack and its simulated drives."""
+import bisect
 import threading
 import time
 
@@ -15,6 +16,8 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from par4_msgs.msg import DriveState
+from par4_ros.drives.master import SYNC_COB_ID, TPDO1_FORMAT
+from par4_ros.drives.sim_drive import FastVirtualBus
 from par4_ros.nodes.can_bridge_node import CanBridgeNode
 
 _count = [0]
@@ -187,3 +190,52 @@ def test_parameter_updates_are_validated(bridge_node):
     assert all(r.successful for r in results)
     assert node.master.config.following_error_limit == 0.08 and node.master.torque_model is None
     assert node.get_parameter("following_error_limit").value == 0.08
+
+
+def test_joint_states_are_stamped_with_the_sync_their_positions_answer(bridge_node):
+    node, client, channel = bridge_node
+    assert wait_until(lambda: client.latest_position() is not None, 5.0)
+    ok, message = node.master.enable()
+    assert ok, message
+    master, period = node.master, node.master.config.sync_period
+    monitor = FastVirtualBus(channel=channel)  # sees every SYNC and TPDO, stamped when sent
+    try:
+        with client.lock:
+            client.joint_states.clear()
+        t, p, v, a = quintic_move(master.commanded.copy(), [0.3, -0.2, 0.25, -0.15], 0.4)
+        code, text = master.submit_trajectory(t, p, v, a)
+        assert code == 1, text
+        assert wait_until(lambda: client.latest_position() is not None
+                          and np.allclose(client.latest_position(), p[-1], atol=2e-3), 3.0)
+        frames = []
+        while (frame := monitor.recv(timeout=0)) is not None:
+            frames.append(frame)
+    finally:
+        monitor.shutdown()
+    with client.lock:
+        states = list(client.joint_states)
+    stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in states]
+    assert len(states) > 40 and all(b > a for a, b in zip(stamps, stamps[1:]))  # strictly increasing
+    # On the bus: each TPDO1 answers the newest SYNC sent before it (both stamped with the wall clock,
+    # which the node's ROS clock is without sim time).
+    syncs = [f.timestamp for f in frames if f.arbitration_id == SYNC_COB_ID]
+    measured = {k: {} for k in range(4)}  # joint -> position -> [SYNC times]
+    for frame in frames:
+        k = frame.arbitration_id - 0x180 - master.config.node_ids[0]
+        if 0 <= k < 4 and len(frame.data) == TPDO1_FORMAT.size:
+            counts = TPDO1_FORMAT.unpack(bytes(frame.data))[1]
+            index = bisect.bisect_right(syncs, frame.timestamp) - 1
+            if index >= 0:
+                measured[k].setdefault(master._to_position(k, counts), []).append(syncs[index])
+    checked = 0
+    for message, stamp in zip(states, stamps):
+        sync_times = [measured[k].get(message.position[k], []) for k in range(4)]
+        if not all(len(times) == 1 for times in sync_times):
+            continue  # at rest (the same position answered several SYNCs) or from before the monitor
+        checked += 1
+        answered = [times[0] for times in sync_times]
+        assert all(abs(stamp - sync) <= period for sync in answered), (stamp, answered, period)
+        # All four answer the same SYNC, and the stamp is its time (to a thread switch: the master
+        # reads its clock just before the send, the bus stamps the frame in it).
+        assert len(set(answered)) == 1 and abs(stamp - answered[0]) <= 0.25 * period, (stamp, answered)
+    assert checked > 20, checked  # the move: about 0.4 s at 200 Hz

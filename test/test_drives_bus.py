@@ -1,4 +1,5 @@
 """DriveMaster against the simulated CiA 402 drives on a virtual bus: boot, playback, safety, garbage."""
+import threading
 import time
 
 import can
@@ -257,23 +258,23 @@ def assert_recovers(master, sims):
 def test_stale_tpdos_quick_stop_and_recovery():
     with bridge(enable=True) as (master, sims):
         recorder = RpdoRecorder(master)
-        stalls = len(master.stats.stalls)
         frozen_at = master._tick
         sims.freeze_tpdos(2)
         assert wait_until(lambda: master.faults, 1.0)
         tick, cause = latch(master, "no TPDO")
         assert "drive 2 (joint_1)" in cause
         n = master.config.tpdo_stale_periods
-        grace = n if len(master.stats.stalls) > stalls else 0  # after a stall of this process
-        # Silence is judged once the receive queue is drained, or after a heartbeat timeout at most.
+        # Counted in SYNCs sent (a stall of this process sends none), up to the bus time the receive
+        # thread has handled: its lag (allowed here up to a heartbeat timeout) defers the judgement.
         deferral = round(master.config.heartbeat_timeout / master.config.sync_period)
-        assert tick - frozen_at <= n + 3 + grace + deferral
+        assert tick - frozen_at <= n + 3 + deferral
         assert quick_stop_tick(recorder, frozen_at) - tick <= 2
         assert wait_until(lambda: all(d.state == State.SWITCH_ON_DISABLED for d in sims.drives.values() if d.node_id != 2))
         ok, message = master.reset_fault()
         assert not ok and "no TPDO" in message  # the cause is still there
+        answered = master.drives[1].tpdo_count
         sims.freeze_tpdos(2, False)
-        time.sleep(0.02)
+        assert wait_until(lambda: master.drives[1].tpdo_count > answered + 2)  # answering again
         assert_recovers(master, sims)
 
 
@@ -290,6 +291,119 @@ def test_heartbeat_loss_quick_stop_and_recovery():
         sims.set_heartbeat(4, True)
         time.sleep(0.05)
         assert_recovers(master, sims)
+
+
+def starve_receive_thread(master, seconds):
+    """The master's receive thread stops reading for `seconds`, once (frames queue up meanwhile), as
+    when it waits for the CPU. Returns (event set when it reads again, [age (s) of the first frame it
+    read then])."""
+    receive = master.bus.recv
+    resumed = threading.Event()
+    pending = [seconds]
+    ages = []
+
+    def starved_recv(timeout=None):
+        if not pending:
+            return receive(timeout)
+        time.sleep(pending.pop())
+        message = receive(timeout)
+        if message is not None:
+            ages.append(time.time() - message.timestamp)
+        resumed.set()
+        return message
+
+    master.bus.recv = starved_recv
+    return resumed, ages
+
+
+def heartbeat_silence_at_latch(master, node_id):
+    """(s between the drive's last heartbeat received and the latch of its loss, the latch tick)."""
+    for tick, when, cause in list(master.fault_log):
+        if "heartbeat" in cause and f"drive {node_id} " in cause:
+            return when - master._by_node[node_id].last_heartbeat, tick
+    return None, None
+
+
+def test_a_starved_receive_thread_fakes_no_heartbeat_or_tpdo_loss():
+    with bridge(enable=True) as (master, sims):
+        timeout = master.config.heartbeat_timeout
+        stale = master.config.tpdo_stale_periods * master.config.sync_period
+        seconds = 3 * timeout  # well past the heartbeat timeout and the stale-TPDO time (0.02 s)
+        ticks = master._tick
+        resumed, ages = starve_receive_thread(master, seconds)
+        assert resumed.wait(2.0)
+        assert ages and ages[0] > max(timeout, stale), ages  # the reader really fell that far behind
+        time.sleep(0.1)  # it catches up (about 0.3 s of frames)
+        # SYNC ran all along and the drives answered: the silence was the reader's, not the bus's.
+        assert master._tick - ticks > 0.5 * seconds / master.config.sync_period
+        assert not master.faults, master.faults
+        assert enabled_states(master) and all(d.heartbeat_ok for d in master.drives)
+        assert all(master.snapshot()["heartbeat_ok"])
+
+
+class Delays:
+    """What may hold a judgement up here, from now on: stalls of this process (silence then does not
+    count: the drives simulated here stall with it), the latest a SYNC tick went out (a late tick
+    judges late) and how far the receive thread was behind the clock when a fault latched (it waits
+    for a CPU like any thread on this shared machine)."""
+
+    def __init__(self, master):
+        self.master = master
+        self.stalls, self.ticks = len(master.stats.stalls), len(master.stats.lateness)
+        self.receive_lag = 0.0
+        latch = master._latch
+
+        def latch_noting_the_lag(cause):
+            self.receive_lag = max(self.receive_lag, master.clock() - master._rx_horizon)
+            latch(cause)
+        master._latch = latch_noting_the_lag
+
+    def total(self):
+        stats = self.master.stats
+        lateness = list(stats.lateness)[self.ticks:]
+        return sum(list(stats.stalls)[self.stalls:]) + max(lateness, default=0.0) + self.receive_lag
+
+
+def test_heartbeat_loss_is_found_within_the_timeout_and_two_sync_periods():
+    with bridge(enable=True) as (master, sims):
+        delays = Delays(master)
+        sims.set_heartbeat(4, False)
+        assert wait_until(lambda: heartbeat_silence_at_latch(master, 4)[0] is not None, 1.0)
+        silence, _ = heartbeat_silence_at_latch(master, 4)
+        timeout, period = master.config.heartbeat_timeout, master.config.sync_period
+        assert silence > timeout  # never before the timeout
+        assert silence <= timeout + 2 * period + delays.total(), (silence, delays.total())
+        assert all("drive 4 " in cause for cause in master.faults), master.faults
+
+
+def test_a_heartbeat_lost_while_the_receive_thread_is_starved_is_found_when_it_catches_up():
+    with bridge(enable=True) as (master, sims):
+        resumed, _ = starve_receive_thread(master, 3 * master.config.heartbeat_timeout)
+        time.sleep(0.02)  # the reader is asleep now
+        sims.set_heartbeat(4, False)
+        assert resumed.wait(2.0)
+        assert wait_until(lambda: master.faults, 1.0)
+        assert heartbeat_silence_at_latch(master, 4)[0] is not None, master.faults
+        assert all("drive 4 " in cause for cause in master.faults), master.faults
+
+
+def test_a_silent_bus_is_found_within_the_bounds():
+    # Every drive silent at once: no frame arrives, the receive horizon moves on with the idle waits.
+    with bridge(enable=True) as (master, sims):
+        delays = Delays(master)
+        frozen_at = master._tick
+        for node_id in master.config.node_ids:
+            sims.freeze_tpdos(node_id)
+            sims.set_heartbeat(node_id, False)
+        assert wait_until(lambda: all(heartbeat_silence_at_latch(master, n)[0] is not None
+                                      for n in master.config.node_ids), 1.0), master.faults
+        n, period, timeout = master.config.tpdo_stale_periods, master.config.sync_period, master.config.heartbeat_timeout
+        for drive in master.drives:
+            tick, cause = latch(master, f"drive {drive.node_id} ({drive.joint_name}): no TPDO")
+            assert cause is not None, master.faults
+            assert tick - frozen_at <= n + 4, (tick, frozen_at)  # SYNCs sent: stalls add none
+            silence, _ = heartbeat_silence_at_latch(master, drive.node_id)
+            assert timeout < silence <= timeout + 2 * period + delays.total(), (silence, delays.total())
 
 
 def test_emcy_quick_stops_all_drives_and_recovers():

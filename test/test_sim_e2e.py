@@ -72,8 +72,11 @@ def check_run(out: pathlib.Path, output: str, code: int, cycles: int, namespace:
     span = stamps[-1] - stamps[0]
     planned = metrics[0].planned_cycle_time
     assert span > cycles * planned
-    # The bridge publishes joint_states at its configured rate (200 Hz); allow for start-up and stalls.
-    assert 0.5 * 200 * span < len(joint_states) < 1.1 * 200 * span + 10
+    # The bridge publishes joint_states at its configured rate (200 Hz) when the drives have answered a
+    # newer SYNC: stalls of this machine skip some, never repeat one. Each is stamped with its SYNC's
+    # time, so the stamps strictly increase (a second publisher on this topic would interleave).
+    assert 0.25 * 200 * span < len(joint_states) < 1.1 * 200 * span + 10
+    assert all(later > earlier for earlier, later in zip(stamps, stamps[1:]))
     # At most one pose per joint state of this stack: another stack's joint states would double it
     # (under load the kinematics node may skip some, and the recorder matches topics one by one).
     assert 0 < len(topic(messages, namespace, "tcp_pose")) < 1.1 * len(joint_states) + 20

@@ -7,11 +7,23 @@ went out after its deadline; a tick more than a period late counts the skipped p
 drives hold their last target; the trajectory clock pauses for the missed time, so the drives get the
 planned setpoints late, never a jump). Latency: JointTrajectory published -> its first RPDO on the
 bus, through the real node and DDS (arrival in the node's callback -> first RPDO as well).
+
+Machine figures first (machine_stall_*): a probe in a process of its own (C if gcc is there, else
+Python with gc off), SCHED_FIFO if permitted, spins on the monotonic clock and records the longest
+gap between two reads and how often a gap exceeds 1 ms: the time the machine takes the CPU away from
+a thread that never yields. No SYNC loop here can do better. It spins in windows of 20 ms with 2 ms
+sleeps: a FIFO thread that never sleeps is throttled by the kernel itself (sched_rt_runtime_us,
+950 ms of each second by default), a gap of 50 ms a second that is no stall of the machine and that
+the SYNC thread, asleep most of each period, never meets.
 """
 from __future__ import annotations
 
 import math
 import os
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -23,6 +35,142 @@ from . import Figure
 
 def _seconds() -> float:
     return float(os.environ.get("PAR4_BENCH_CAN_SECONDS", "60"))
+
+
+PROBE_WINDOW, PROBE_SLEEP = 0.020, 0.002  # s: spin, then sleep (91 % duty, under the RT throttle)
+PROBE_PRIORITY = 80  # as the SYNC thread runs in stream()
+
+# argv: seconds, priority, window, sleep. Prints: longest gap (s), gaps > 1 ms, s spun, 1 if FIFO.
+_PROBE_C = r"""
+#include <sched.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec + t.tv_nsec * 1e-9; }
+int main(int argc, char **argv) {
+    if (argc < 5) return 2;
+    double seconds = atof(argv[1]), window = atof(argv[3]), rest = atof(argv[4]);
+    struct sched_param param = { .sched_priority = atoi(argv[2]) };
+    int fifo = param.sched_priority > 0 && sched_setscheduler(0, SCHED_FIFO, &param) == 0;
+    double start = now(), worst = 0.0, spun = 0.0;
+    long over = 0;
+    struct timespec pause = { 0, (long)(rest * 1e9) };
+    while (now() - start < seconds) {
+        double begin = now(), last = begin, end = begin + window, t;
+        do {
+            t = now();
+            if (t - last > worst) worst = t - last;
+            if (t - last > 1e-3) over++;
+            last = t;
+        } while (t < end);
+        spun += last - begin;
+        nanosleep(&pause, NULL);
+    }
+    printf("%.9f %ld %.6f %d\n", worst, over, spun, fifo);
+    return 0;
+}
+"""
+
+_PROBE_PY = """
+import gc, os, sys, time
+gc.disable()
+seconds, priority, window, rest = float(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
+fifo = 0
+if priority > 0:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        fifo = 1
+    except (AttributeError, OSError):
+        pass
+clock = time.monotonic
+start = clock()
+worst, over, spun = 0.0, 0, 0.0
+while clock() - start < seconds:
+    begin = last = clock()
+    end = begin + window
+    while True:
+        t = clock()
+        gap = t - last
+        if gap > worst:
+            worst = gap
+        if gap > 1e-3:
+            over += 1
+        last = t
+        if t >= end:
+            break
+    spun += last - begin
+    time.sleep(rest)
+print(worst, over, spun, fifo)
+"""
+
+
+def _steal_and_total() -> tuple[int, int]:
+    """(steal, all) jiffies of all CPUs so far (/proc/stat): the hypervisor's share, when it says."""
+    with open("/proc/stat", encoding="ascii") as stat:
+        values = [int(v) for v in stat.readline().split()[1:]]
+    return (values[7] if len(values) > 7 else 0), sum(values[:8])
+
+
+def stall_probe(seconds: float = 10.0) -> dict | None:
+    """Run the probe (see the module docstring); None if it could not run at all."""
+    with tempfile.TemporaryDirectory(prefix="par4_probe_") as directory:
+        command, language = [sys.executable, "-c", _PROBE_PY], "python"
+        compiler = shutil.which("gcc") or shutil.which("cc")
+        if compiler:
+            source, binary = os.path.join(directory, "probe.c"), os.path.join(directory, "probe")
+            with open(source, "w", encoding="ascii") as stream:
+                stream.write(_PROBE_C)
+            try:
+                built = subprocess.run([compiler, "-O2", "-o", binary, source], capture_output=True, timeout=60)
+                if built.returncode == 0:
+                    command, language = [binary], "C"
+            except (OSError, subprocess.SubprocessError):
+                pass
+        arguments = [str(seconds), str(PROBE_PRIORITY), str(PROBE_WINDOW), str(PROBE_SLEEP)]
+        try:
+            steal0, total0 = _steal_and_total()
+        except (OSError, ValueError):
+            steal0 = total0 = None
+        try:
+            done = subprocess.run(command + arguments, capture_output=True, text=True, timeout=seconds + 30)
+            worst, over, spun, fifo = done.stdout.split()
+            worst, over, spun, fifo = float(worst), int(over), float(spun), fifo == "1"
+        except (OSError, subprocess.SubprocessError, ValueError):
+            return None
+        steal = None
+        if steal0 is not None:
+            try:
+                steal1, total1 = _steal_and_total()
+                steal = 100.0 * (steal1 - steal0) / max(total1 - total0, 1)
+            except (OSError, ValueError):
+                pass
+    if spun <= 0:
+        return None
+    return {"max_ms": worst * 1e3, "per_min": over / spun * 60.0, "spun_s": spun, "fifo": fifo,
+            "language": language, "steal_percent": steal}
+
+
+def machine_figures(seconds: float) -> list[Figure]:
+    try:
+        probe = stall_probe(seconds)
+    except Exception:  # the probe explains figures; it must never cost them
+        probe = None
+    if probe is None:
+        return []
+    scheduling = f"SCHED_FIFO {PROBE_PRIORITY}" if probe["fifo"] else "normal scheduling"
+    how = (f"{probe['language']} probe, {scheduling}, "
+           f"{probe['spun_s']:.1f} s spun in {PROBE_WINDOW * 1e3:.0f} ms windows (sleeping {PROBE_SLEEP * 1e3:.0f} ms "
+           f"between: under the kernel's RT throttle)")
+    steal = f"; hypervisor steal {probe['steal_percent']:.1f} % of CPU time meanwhile" \
+        if probe["steal_percent"] is not None else ""
+    return [
+        Figure("machine_stall_max_ms", probe["max_ms"], "ms",
+               f"longest time a loop that never yields lost the CPU ({how}){steal}: no SYNC loop on this "
+               f"machine can beat it, so SYNC lateness up to this is the machine's, not the bridge's"),
+        Figure("machine_stalls_over_1ms_per_min", probe["per_min"], "1/min",
+               "how often that loop lost the CPU for more than 1 ms: the rate of missed-period risks "
+               "at 1 kHz (and of > 0.5 ms lateness) that no SYNC loop here can avoid"),
+    ]
 
 
 def stream(period: float, seconds: float) -> dict:
@@ -138,7 +286,8 @@ def latency(samples: int = 40) -> tuple[list[float], list[float]]:
 
 def run() -> list[Figure]:
     seconds = _seconds()
-    figures = []
+    # Before the streams, alone: the probe spins a core at real-time priority.
+    figures = machine_figures(float(os.environ.get("PAR4_BENCH_PROBE_SECONDS", "10")))
     for period, label in ((0.002, "500hz"), (0.001, "1khz")):
         result = stream(period, seconds)
         note = (f"{seconds:.0f} s, 4 simulated drives in-process, {result['ticks']} ticks; p50 "

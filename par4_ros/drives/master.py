@@ -17,12 +17,22 @@ Timing semantics (what the drives see):
 - Every setpoint is clipped to the joint limits and step-limited before it is sent; clipping counts.
 - A TPDO is paired with the SYNC it answers (by its receive timestamp), not with the tick current when
   the receive thread gets to it, so its following error compares the position with the right target.
+  Its measurement time (DriveStatus.sample_time) is that SYNC's send time.
+- Silence (stale TPDOs, heartbeat loss) is judged on bus time the receive thread has processed (the
+  receive horizon: the receive time of the newest frame handled, or the end of a wait that brought
+  nothing), never on the time the thread happens to get to the frames: a starved receive thread does
+  not fake a loss; once it catches up, a drive that really went silent is found. Stale TPDOs count
+  SYNCs sent, heartbeat silence only time this process ran (its stalls silence simulated drives).
+  A receive thread that has not caught up for RECEIVE_BLIND_LIMIT (or two heartbeat timeouts) is a
+  fault of its own.
+- joint states: `measurement`, the newest complete set of the drives' answers to one SYNC.
 Safety: stale TPDOs for tpdo_stale_periods, heartbeat loss, EMCY, a drive in FAULT, following error
 above the limit, a failed send -> quick stop of all drives in the same tick (or the next, if the send
 failed), latched causes, recovery with reset_fault() and enable(). Drives are only enabled by enable().
 """
 from __future__ import annotations
 
+import bisect
 import collections
 import enum
 import math
@@ -48,6 +58,12 @@ from .units import INT32_MAX, INT32_MIN, JointScaling
 
 SYNC_COB_ID = 0x080
 SWITCH_INTERVAL = 0.0002  # s, see _sync_loop
+# s: frame timestamps older than this at processing are taken for another time base (hardware clocks)
+RECEIVE_AGE_LIMIT = 10.0
+# s: two clock reads further apart than this were split by a thread switch: no offset from them
+CLOCK_PAIR_LIMIT = 20e-6
+# s: a receive thread that has not caught up with the bus for this long leaves the master blind
+RECEIVE_BLIND_LIMIT = 1.0
 NMT_STATES = {0x00: "BOOTUP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
 RPDO_FORMAT = struct.Struct("<Hih")   # controlword, target position, torque offset
 TPDO1_FORMAT = struct.Struct("<Hih")  # statusword, position actual, torque actual
@@ -142,6 +158,10 @@ class BridgeConfig:
         return config
 
 
+def _sent_time(sync_stamp: tuple[float, int]) -> float:
+    return sync_stamp[0]
+
+
 def _interpolation_period_code(period: float) -> Optional[tuple[int, int]]:
     """0x60C2 (value, exponent) with value * 10^exponent = period."""
     for exponent in range(-3, -7, -1):
@@ -169,7 +189,7 @@ class DriveStatus:
     nmt_state: str = "UNKNOWN"
     booted: bool = False
     configured: bool = False
-    last_heartbeat: Optional[float] = None
+    last_heartbeat: Optional[float] = None  # receive time (master clock) of the latest heartbeat
     statusword: int = 0
     state: State = State.UNKNOWN
     mode_display: int = 0
@@ -178,7 +198,7 @@ class DriveStatus:
     torque: float = math.nan
     position_counts: Optional[int] = None
     tpdo_tick: int = -1        # the SYNC (tick) the latest TPDO1 answers
-    tpdo_received_tick: int = -1  # the tick when the receive thread took it (silence is judged on this)
+    sample_time: float = math.nan  # when position/torque were measured (master clock): that SYNC's time
     tpdo_count: int = 0
     last_emcy_code: int = 0
     last_emcy_text: str = ""
@@ -187,6 +207,17 @@ class DriveStatus:
     @property
     def heartbeat_ok(self) -> bool:
         return self.last_heartbeat is not None
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """Every drive's TPDOs answering one SYNC: the arm's state at one instant (rad, rad/s, N.m)."""
+
+    tick: int
+    time: float  # master clock: when that SYNC went out, the drives' measurement instant
+    position: np.ndarray
+    velocity: np.ndarray
+    torque: np.ndarray
 
 
 @dataclass
@@ -266,9 +297,15 @@ class DriveMaster:
         self.commanded_velocity = np.zeros(n)
         self.commanded_torque = np.zeros(n)
         self._targets = collections.deque(maxlen=8)  # (tick, targets rad or None) for following errors
-        # (wall-clock time just before the SYNC went out, tick): a TPDO is the answer to the newest SYNC
-        # sent before its receive timestamp, however late the receive thread gets to it.
-        self._sync_stamps: collections.deque = collections.deque(maxlen=64)
+        # (master-clock time just before the SYNC went out, tick): a TPDO is the answer to the newest SYNC
+        # sent before its receive time, however late the receive thread gets to it. About a second of
+        # them, so a receive thread that catches up after a long stall still pairs its frames right.
+        self._sync_stamps: collections.deque = collections.deque(maxlen=1024)
+        # The newest complete set of TPDOs (every drive's answers to one SYNC); see _collect.
+        self.measurement: Optional[Measurement] = None
+        self._set_all = frozenset((k, pdo) for k in range(n) for pdo in (0, 1))
+        self._set_tick, self._set_time, self._set_missing, self._set_values = -1, math.nan, set(), None
+        self._stall_spans: collections.deque = collections.deque(maxlen=256)  # (start, end) master clock
         self._last_sent_counts: Optional[np.ndarray] = None
         self._playing: Optional[JointTrajectory] = None
         self._enabled_all = False
@@ -316,7 +353,7 @@ class DriveMaster:
             for drive in self.drives:
                 drive.booted = drive.configured = False
                 drive.last_heartbeat = None
-                drive.tpdo_tick = drive.tpdo_received_tick = -1
+                drive.tpdo_tick = -1
         try:
             self._send(0x000, bytes([0x82, 0]))  # reset communication, all nodes
         except can.CanError as error:
@@ -348,6 +385,7 @@ class DriveMaster:
         with self.lock:
             self.booted = True
             self._boot_time = self.clock()
+            self._boot_tick = self._tick
             self.boot_error = ""
             self.mode = Mode.DISABLED
             self.faults = []
@@ -409,6 +447,7 @@ class DriveMaster:
             drive.mode_display = mode_display
             drive.position_counts = position
             drive.position = self._to_position(k, position)
+            drive.sample_time = self.clock()  # the SDO answer just came: measured about now
 
     def close(self) -> None:
         """Quick stop anything moving, disable, stop the threads, close the bus (if ours)."""
@@ -565,7 +604,7 @@ class DriveMaster:
         with self.lock:
             return {
                 "drives": [DriveStatus(**{f: getattr(d, f) for f in d.__dataclass_fields__}) for d in self.drives],
-                "heartbeat_ok": [self._heartbeat_alive(d, self.clock()) for d in self.drives],
+                "heartbeat_ok": [self._heartbeat_alive(d, self._rx_horizon) for d in self.drives],
                 "mode": self.mode, "enabled": self._enabled_all and self.mode == Mode.ENABLED,
                 "faults": list(self.faults), "booted": self.booted, "boot_error": self.boot_error,
                 "commanded": self.commanded.copy(), "commanded_torque": self.commanded_torque.copy(),
@@ -591,25 +630,56 @@ class DriveMaster:
 
     def _receive_loop(self) -> None:
         while not self._stop.is_set():
+            # While SYNC runs, a silent bus (every drive lost) must still move the receive horizon
+            # on within a period: wait for a frame no longer than half of one.
+            wait = 0.5 * self.config.sync_period if self._sync_thread is not None else 0.05
+            waiting_since = self.clock()
             try:
-                message = self.bus.recv(timeout=0.05)
+                message = self.bus.recv(timeout=wait)
             except can.CanError:
                 continue
             except Exception:  # a closed bus at shutdown
                 if self._stop.is_set():
                     return
                 continue
-            self._rx_time = self.clock()
             if message is None:
+                # recv gives up only once the whole wait has passed with nothing received: every frame
+                # received before its end has been handled. (Not the clock now: this thread may have
+                # been preempted since, with frames queuing up unread; but an interface may give up early.)
+                self._rx_horizon = min(waiting_since + wait, self.clock())
                 continue
+            received = self._receive_time(message)
             try:
-                self._dispatch(message)
+                self._dispatch(message, received)
             except Exception:  # nothing a frame carries may stop reception
                 with self.lock:
                     self.stats.malformed_frames += 1
+            # Frames come in order: everything received up to this one has been handled.
+            self._rx_horizon = received
 
-    def _dispatch(self, message: can.Message) -> None:
+    def _receive_time(self, message: can.Message) -> float:
+        """When the frame was received, on the master clock.
+
+        python-can stamps frames with the wall clock when they are received (virtual bus: when
+        sent; socketcan: by the kernel), mapped here with the offset of the two clocks read back to
+        back: a TPDO comes a fraction of a period after its SYNC, so the mapping must be good to
+        microseconds (a pair of reads split by a thread switch keeps the previous offset). Stamps
+        from another time base (hardware clocks of some interfaces) or from the future: the
+        processing time."""
+        before = self.clock()
+        wall = time.time()
+        now = self.clock()
+        if now - before < CLOCK_PAIR_LIMIT or self._wall_offset is None:
+            self._wall_offset = wall - 0.5 * (before + now)
+        stamp = message.timestamp
+        if stamp and 0.0 <= wall - stamp < RECEIVE_AGE_LIMIT:
+            return min(stamp - self._wall_offset, now)
+        return now
+
+    def _dispatch(self, message: can.Message, received: Optional[float] = None) -> None:
         cob_id, data = message.arbitration_id, bytes(message.data)
+        if received is None:
+            received = self._receive_time(message)
         if message.is_extended_id or message.is_remote_frame or message.is_error_frame:
             with self.lock:
                 self.stats.unknown_frames += 1
@@ -631,9 +701,10 @@ class DriveMaster:
                 drive.position_counts = position
                 drive.position = direction * (position - zero) / counts_per_rad
                 drive.torque = direction * torque * torque_scale
-                drive.tpdo_tick = self._answered_tick(message.timestamp)
-                drive.tpdo_received_tick = self._tick
+                drive.tpdo_tick, drive.sample_time = self._answered_sync(received)
                 drive.tpdo_count += 1
+                self._collect(self._index[node_id], 0, drive.tpdo_tick, drive.sample_time,
+                              drive.position, drive.torque)
         elif function == 0x280:
             if len(data) != TPDO2_FORMAT.size:
                 return self._malformed()
@@ -641,6 +712,8 @@ class DriveMaster:
             velocity, = TPDO2_FORMAT.unpack(data)
             with self.lock:
                 drive.velocity = direction * velocity / counts_per_rad
+                tick, when = self._answered_sync(received)
+                self._collect(self._index[node_id], 1, tick, when, drive.velocity)
         elif function == 0x700:
             if len(data) != 1 or data[0] not in NMT_STATES:
                 return self._malformed()
@@ -652,7 +725,7 @@ class DriveMaster:
                     if self.booted:
                         self._latch(f"drive {node_id} ({drive.joint_name}) rebooted (boot-up message)")
                 else:
-                    drive.last_heartbeat = self.clock()
+                    drive.last_heartbeat = received
         elif function == 0x080:
             try:
                 emergency = emcy.decode(node_id, data)
@@ -671,20 +744,54 @@ class DriveMaster:
             with self.lock:
                 self.stats.unknown_frames += 1
 
-    def _answered_tick(self, timestamp: float) -> int:
-        """The SYNC (tick) a TPDO received at `timestamp` answers (caller holds the lock).
+    def _answered_sync(self, received: float) -> tuple[int, float]:
+        """(tick, SYNC time) of the SYNC a TPDO received at `received` (master clock) answers: the
+        newest sent before it (caller holds the lock).
 
         The receive thread may get to a frame periods after it arrived (GIL, scheduling): labelling it
         with the tick current at processing time would pair the measured position with a later target,
         a following error of speed x periods that is not there. Interfaces whose timestamps are not
-        on the wall clock (hardware time bases) fall back to the current tick."""
-        stamps = self._sync_stamps
-        if not stamps or not timestamp or not stamps[0][0] - 1.0 <= timestamp <= time.time() + 0.1:
+        usable have their frames received at processing time (_receive_time): the current tick."""
+        if not self._sync_stamps:
+            return self._tick, received
+        sync = self._sync_before(received)
+        if sync is None:  # older than the SYNCs kept: measured before `received` at least
+            return self._sync_stamps[0][1] - 1, received
+        return sync[1], sync[0]
+
+    def _tick_at(self, when: float) -> int:
+        """The newest SYNC (tick) sent at or before `when` (master clock; caller holds the lock)."""
+        if not self._sync_stamps:
             return self._tick
-        for sent, tick in reversed(stamps):
-            if sent <= timestamp:
-                return tick
-        return stamps[0][1] - 1
+        sync = self._sync_before(when)
+        return self._sync_stamps[0][1] - 1 if sync is None else sync[1]
+
+    def _sync_before(self, when: float) -> Optional[tuple[float, int]]:
+        stamps = self._sync_stamps
+        if stamps[-1][0] <= when:  # the usual case: the receive thread keeps up
+            return stamps[-1]
+        index = bisect.bisect_right(stamps, when, key=_sent_time) - 1
+        return stamps[index] if index >= 0 else None
+
+    def _collect(self, k: int, pdo: int, tick: int, when: float, *values: float) -> None:
+        """Gather the TPDOs (pdo 0: position, torque; 1: velocity) of drive k answering SYNC `tick`;
+        once all drives' have come, that set is the newest Measurement (caller holds the lock)."""
+        if tick != self._set_tick:
+            if tick < self._set_tick:
+                return  # an answer to an older SYNC than the set being gathered: that one is incomplete
+            self._set_tick, self._set_time, self._set_missing = tick, when, set(self._set_all)
+            self._set_values = np.full((3, len(self.drives)), math.nan)
+        elif self._set_missing is None:
+            return  # that set is complete: a repeated frame
+        if pdo == 0:
+            self._set_values[0, k], self._set_values[2, k] = values
+        else:
+            self._set_values[1, k] = values[0]
+        self._set_missing.discard((k, pdo))
+        if not self._set_missing:
+            q, qd, tau = self._set_values
+            self.measurement = Measurement(tick, self._set_time, q, qd, tau)
+            self._set_missing = None
 
     def _malformed(self) -> None:
         with self.lock:
@@ -745,10 +852,10 @@ class DriveMaster:
             late = now - deadline
             if late >= period:
                 # This process did not run for a while (a stall of the whole interpreter, drives
-                # simulated here included): drives get fresh time to answer from now on.
+                # simulated here included): silence on the bus during the stall does not count.
                 skipped = int(late // period)
                 with self.lock:
-                    self._resume_tick, self._resume_time = self._tick + 1, now
+                    self._stall_spans.append((deadline, now))
                     # The trajectory clock pauses for the missed periods: the drives get the planned
                     # setpoint sequence, late, instead of a catch-up jump. Under the lock, so a
                     # trajectory being submitted joins the stream on the same (shifted) clock.
@@ -771,10 +878,11 @@ class DriveMaster:
         with self.lock:
             self._tick += 1  # before the SYNC goes out: TPDOs answering it carry this tick
             self.stats.ticks += 1
-            self._sync_stamps.append((time.time(), self._tick))
             # Safety first, on what answered the previous SYNCs (before this SYNC's answers arrive).
             for cause in self._present_causes(self.clock()):
                 self._latch(cause)
+            # As late as possible before the send: this is the drives' measurement instant too.
+            self._sync_stamps.append((self.clock(), self._tick))
         try:
             self._send(SYNC_COB_ID, b"")
         except can.CanError as error:
@@ -807,33 +915,25 @@ class DriveMaster:
         causes = []
         if not self.booted:
             return causes
-        # Frames waiting in our own receive queue are evidence not yet read: judge silence only when
-        # the receive thread has caught up (or has not run for a heartbeat timeout: then we are blind).
-        # A flood that keeps the queue from ever emptying defers the judgement by a heartbeat timeout at most.
-        backlog = self.bus is not None and getattr(getattr(self.bus, "queue", None), "qsize", lambda: 0)() > 0
-        if backlog and not for_reset and now - self._rx_time < self.config.heartbeat_timeout \
-                and now - self._silence_judged < self.config.heartbeat_timeout:
-            return self._judged_causes(now, for_reset, check_silence=False)
-        if not for_reset:
-            self._silence_judged = now
-        return self._judged_causes(now, for_reset, check_silence=True)
-
-    def _judged_causes(self, now: float, for_reset: bool, check_silence: bool) -> list[str]:
-        causes = []
+        # Silence is judged up to the receive horizon only: what happened on the bus later has not
+        # been read yet, however late that is (see the module docstring).
+        horizon = self._rx_horizon
+        horizon_tick = self._tick_at(horizon)
+        blind_limit = max(RECEIVE_BLIND_LIMIT, 2 * self.config.heartbeat_timeout)
+        if self._running_time(max(horizon, self._boot_time), now) > blind_limit:
+            causes.append(f"receive thread has not caught up with the bus for {now - horizon:.3f} s "
+                          f"(limit {blind_limit} s): no feedback from the drives")
         for k, drive in enumerate(self.drives):
             name = f"drive {drive.node_id} ({drive.joint_name})"
-            if check_silence:
-                # A reset asks strictly: the grace after a stall of this process does not count.
-                # Silence as the receive thread sees it: a drive that answers every SYNC is not silent
-                # because this thread reads its frames late (the backlog rule above covers the lag).
-                received = drive.tpdo_received_tick
-                silent_ticks = self._tick - max(received, 0 if for_reset else self._resume_tick)
-                if received >= 0 and silent_ticks > self.config.tpdo_stale_periods:
-                    causes.append(f"{name}: no TPDO for more than {self.config.tpdo_stale_periods} SYNC periods")
-                elif received < 0 and self._tick > self.config.tpdo_stale_periods + 2:
-                    causes.append(f"{name}: no TPDO since start")
-                if not self._heartbeat_alive(drive, now, strict=for_reset):
-                    causes.append(f"{name}: heartbeat lost (none for {self.config.heartbeat_timeout} s)")
+            # Counted in SYNCs sent: a stall of this process sends none, so it adds no silence.
+            answered = drive.tpdo_tick
+            silent_ticks = horizon_tick - answered
+            if answered >= 0 and silent_ticks > self.config.tpdo_stale_periods:
+                causes.append(f"{name}: no TPDO for more than {self.config.tpdo_stale_periods} SYNC periods")
+            elif answered < 0 and horizon_tick - self._boot_tick > self.config.tpdo_stale_periods + 2:
+                causes.append(f"{name}: no TPDO since start")
+            if not self._heartbeat_alive(drive, horizon, strict=for_reset):
+                causes.append(f"{name}: heartbeat lost (none for {self.config.heartbeat_timeout} s)")
             if drive.state in (State.FAULT, State.FAULT_REACTION_ACTIVE) and not for_reset \
                     and now >= self._reset_grace_until:
                 causes.append(f"{name}: drive in {drive.state.name}" +
@@ -850,28 +950,41 @@ class DriveMaster:
         for k, drive in enumerate(self.drives):
             # As a drive's following error time out (0x6066): the error must persist for
             # following_error_periods TPDO samples in a row (each paired with the target of the SYNC it
-            # answers, see _answered_tick).
+            # answers, see _answered_sync).
             persistent = over[k] >= self.config.following_error_periods
             if abs(drive.following_error) > self.config.following_error_limit and (persistent or for_reset):
                 causes.append(f"drive {drive.node_id} ({drive.joint_name}): following error "
                               f"{drive.following_error:.4f} rad above {self.config.following_error_limit}")
         return causes
 
-    def _heartbeat_alive(self, drive: DriveStatus, now: float, strict: bool = False) -> bool:
-        # Silence counts only while this process ran (strict: regardless).
-        since = self._boot_time if strict else max(self._resume_time, self._boot_time)
-        if drive.last_heartbeat is None:
-            # Before the first heartbeat after boot: allow one timeout from the configuration.
-            return not (self.booted and now - since > self.config.heartbeat_timeout)
-        return now - max(drive.last_heartbeat, since) <= self.config.heartbeat_timeout
+    def _heartbeat_alive(self, drive: DriveStatus, horizon: float, strict: bool = False) -> bool:
+        """No heartbeat gap above the timeout up to `horizon`, the receive horizon (master clock).
+
+        Silence counts only while this process ran (strict, for a reset: regardless): drives simulated
+        here stall with it, and interfaces without receive timestamps see frames at processing time.
+        Before the first heartbeat after boot: one timeout from the configuration."""
+        if drive.last_heartbeat is None and not self.booted:
+            return True
+        last = self._boot_time if drive.last_heartbeat is None else max(drive.last_heartbeat, self._boot_time)
+        silence = horizon - last if strict else self._running_time(last, horizon)
+        return silence <= self.config.heartbeat_timeout
+
+    def _running_time(self, since: float, until: float) -> float:
+        """Time from since to until (master clock) outside the stalls of this process seen by the SYNC loop."""
+        span = until - since
+        for start, end in reversed(self._stall_spans):
+            if end <= since:
+                break  # spans are in time order
+            span -= max(0.0, min(end, until) - max(start, since))
+        return span
 
     _boot_time = 0.0
+    _boot_tick = 0
     _enable_tick = 0
-    _resume_tick = 0
-    _resume_time = 0.0
     _reset_grace_until = 0.0
-    _rx_time = 0.0  # the receive thread's last pass
-    _silence_judged = 0.0
+    # Master-clock time up to which every frame received has been handled by the receive thread.
+    _rx_horizon = 0.0
+    _wall_offset: Optional[float] = None  # time.time() - self.clock(), see _receive_time
 
     def _update_enable_state(self) -> None:
         if self.mode == Mode.ENABLED:

@@ -3,13 +3,16 @@ mode (simulated on python-can's virtual bus by default), driven by par4_ros.driv
 
 Subscribes joint_trajectory (trajectory_msgs/JointTrajectory) and plays it on its own clock; publishes
 joint_states, drive_states (par4_msgs/DriveState, one per drive), /diagnostics (one status per drive and
-one for the bus); services enable, disable, halt (quick stop), reset_fault (std_srvs/Trigger). The
+one for the bus); joint_states (each a complete set of the drives' answers to one SYNC, published when
+there is a newer one) and drive_states are stamped with the measurement time, that SYNC's, on the
+node's ROS clock; services enable, disable, halt (quick stop), reset_fault (std_srvs/Trigger). The
 drives are never enabled without `enable`.
 """
 from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from typing import Any
 
@@ -84,6 +87,8 @@ class CanBridgeNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.rejected_trajectories = 0
         self.last_trajectory_result = "none received"
+        self._last_joint_tick = -1  # the SYNC the newest joint_states published answers
+        self._joint_states_lock = threading.Lock()
 
         services = MutuallyExclusiveCallbackGroup()  # enable blocks until the drives are enabled
         timers = ReentrantCallbackGroup()
@@ -215,23 +220,50 @@ class CanBridgeNode(Node):
         return callback
 
     # -- publishing -----------------------------------------------------------------------------
+    def _ros_time_at(self, when: float) -> Time:
+        """The node's ROS time at master-clock time `when`: the offset of the two clocks, read back to
+        back (a pair split by a thread switch or a stall is read again), applied to `when`. Read
+        anew each time, so ROS clock steps and rate corrections carry over at once."""
+        clock, best = self.master.clock, None
+        for _ in range(3):
+            before = clock()
+            ros = self.get_clock().now()
+            after = clock()
+            if best is None or after - before < best[0]:
+                best = (after - before, ros, 0.5 * (before + after))
+            if after - before < 50e-6:
+                break
+        _, ros, at = best
+        # (not before the clock's zero: a sim clock that has not started yet)
+        return Time(nanoseconds=max(0, ros.nanoseconds + int(round((when - at) * 1e9))), clock_type=ros.clock_type)
+
     def _publish_joint_states(self) -> None:
-        drives = self.master.snapshot()["drives"]
+        # The newest complete set of the drives' answers to one SYNC, stamped with that SYNC's time.
+        # One call at a time (the timers' group is reentrant): stamps must go out in order.
+        with self._joint_states_lock:
+            measured = self.master.measurement
+            if measured is None or measured.tick <= self._last_joint_tick:
+                return  # nothing measured since the last message (no TPDOs, or not yet)
+            self._publish_measurement(measured)
+
+    def _publish_measurement(self, measured) -> None:
         message = JointState()
-        message.header.stamp = self.get_clock().now().to_msg()
-        message.name = [d.joint_name for d in drives]
-        message.position = [float(d.position) for d in drives]
-        message.velocity = [float(d.velocity) for d in drives]
-        message.effort = [float(d.torque) for d in drives]
+        message.header.stamp = self._ros_time_at(measured.time).to_msg()
+        message.name = list(self.master.joint_names)
+        message.position = [float(v) for v in measured.position]
+        message.velocity = [float(v) for v in measured.velocity]
+        message.effort = [float(v) for v in measured.torque]
         if all(math.isfinite(v) for v in message.position):
             self.joint_states_pub.publish(message)
+            self._last_joint_tick = measured.tick
 
     def _publish_drive_states(self) -> None:
         snapshot = self.master.snapshot()
-        stamp = self.get_clock().now().to_msg()
+        now = self.get_clock().now().to_msg()
         for drive, alive in zip(snapshot["drives"], snapshot["heartbeat_ok"]):
             message = DriveState()
-            message.header.stamp = stamp
+            # When its values were measured (never measured yet: now).
+            message.header.stamp = self._ros_time_at(drive.sample_time).to_msg() if math.isfinite(drive.sample_time) else now
             message.joint_name = drive.joint_name
             message.node_id = drive.node_id
             message.state = int(drive.state)
