@@ -83,7 +83,7 @@ def core_figures() -> list[Figure]:
     return figures
 
 
-def service_figures(calls: int = 2000) -> list[Figure]:
+def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
     """Start the node as a subprocess, call it from here: round-trip latencies."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
@@ -101,6 +101,10 @@ def service_figures(calls: int = 2000) -> list[Figure]:
     node_process = ManagedProcess("kinematics", [sys.executable, "-m", "par4_ros.nodes.kinematics_node"]
                                   + ros_args(namespace), log_path=pathlib.Path(log))
     node_process.start(env=env)
+    # The floor: the same round trip to a service that does nothing, in a lean node of its own.
+    floor_process = ManagedProcess("echo", [sys.executable, "-m", "par4_ros.benchmarks.kinematics", "--echo-server"]
+                                   + ros_args(namespace + "_floor"), log_path=pathlib.Path(log + ".floor"))
+    floor_process.start(env=env)
     context = rclpy.Context()
     rclpy.init(context=context)
     try:
@@ -110,6 +114,7 @@ def service_figures(calls: int = 2000) -> list[Figure]:
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         single = node.create_client(SolveIK, "solve_ik")
+        floor = node.create_client(SolveIK, f"{namespace}_floor/solve_ik")
         batch = node.create_client(SolveIKBatch, "solve_ik_batch")
         if not (single.wait_for_service(timeout_sec=30.0) and batch.wait_for_service(timeout_sec=10.0)):
             raise RuntimeError(f"kinematics node did not come up: {node_process.tail()}")
@@ -134,14 +139,32 @@ def service_figures(calls: int = 2000) -> list[Figure]:
             requests.append(SolveIK.Request(poses=[msg]))
         for request in requests[:100]:  # warm-up: discovery, first-call allocations
             call(single, request)
-        latencies = []
-        for request in requests:
-            start = time.perf_counter()
-            response = call(single, request)
-            latencies.append(time.perf_counter() - start)
-            if len(response.codes) != 1:
-                raise RuntimeError("solve_ik answered without a code")
-        latencies_ms = np.array(latencies) * 1e3
+        rounds_ms = []
+        for _ in range(rounds):
+            latencies = []
+            for request in requests:
+                start = time.perf_counter()
+                response = call(single, request)
+                latencies.append(time.perf_counter() - start)
+                if len(response.codes) != 1:
+                    raise RuntimeError("solve_ik answered without a code")
+            rounds_ms.append(np.array(latencies) * 1e3)
+        # As for the core figures: the round least disturbed by other processes on this shared VM
+        # (lowest median) gives both percentiles; every round is listed in the note.
+        latencies_ms = min(rounds_ms, key=lambda r: float(np.percentile(r, 50)))
+        all_rounds = ", ".join(f"{np.percentile(r, 50):.3f}/{np.percentile(r, 99):.3f}" for r in rounds_ms)
+        if not floor.wait_for_service(timeout_sec=10.0):
+            raise RuntimeError(f"echo server did not come up: {floor_process.tail()}")
+        for request in requests[:100]:
+            call(floor, request)
+        floor_p50 = math.inf
+        for _ in range(rounds):
+            latencies = []
+            for request in requests:
+                start = time.perf_counter()
+                call(floor, request)
+                latencies.append(time.perf_counter() - start)
+            floor_p50 = min(floor_p50, float(np.percentile(latencies, 50)) * 1e3)
         flat = array.array("d", _workspace_poses(1000, seed=4).ravel().tobytes())
         batch_request = SolveIKBatch.Request(poses=flat)
         for _ in range(5):
@@ -157,13 +180,19 @@ def service_figures(calls: int = 2000) -> list[Figure]:
     finally:
         rclpy.try_shutdown(context=context)
         node_process.stop()
-    os.unlink(log)  # kept only when something failed, for the traceback's hint
-    note = (f"one pose per SolveIK call, {calls} calls, {machine}, client in the benchmark process, node in another "
+        floor_process.stop()
+    os.unlink(log)
+    os.unlink(log + ".floor")  # kept only when something failed, for the traceback's hint
+    note = (f"one pose per SolveIK call, the least disturbed of {rounds} rounds of {calls} calls (p50/p99 ms of each: "
+            f"{all_rounds}), {machine}, client in the benchmark process, node in another "
             "(Fast DDS, localhost), client node without parameter services, spin_once loop; the node's services on "
             "their own node and SingleThreadedExecutor")
     return [
         Figure("ik_service_p50_ms", float(np.percentile(latencies_ms, 50)), "ms", note),
         Figure("ik_service_p99_ms", float(np.percentile(latencies_ms, 99)), "ms", note),
+        Figure("ik_service_floor_p50_ms", floor_p50, "ms",
+               "the same client and rounds against a SolveIK service that does nothing (a lean rclpy node, "
+               "SingleThreadedExecutor, in another process): what rclpy and Fast DDS cost here on their own"),
         Figure("ik_service_batch1000_ms", float(statistics.median(batch_ms)), "ms",
                "SolveIKBatch with 1000 poses, median of 100 calls, same set-up"),
     ]
@@ -173,6 +202,28 @@ def run() -> list[Figure]:
     return core_figures() + service_figures()
 
 
-if __name__ == "__main__":  # the service part alone: python -m par4_ros.benchmarks.kinematics
+def _echo_server() -> None:
+    """A SolveIK server that answers with an empty response: the floor of the service figures."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    from par4_msgs.srv import SolveIK
+
+    rclpy.init()
+    node = rclpy.create_node("bench_echo", start_parameter_services=False)
+    node.create_service(SolveIK, "solve_ik", lambda request, response: response)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__" and "--echo-server" in sys.argv:
+    _echo_server()
+elif __name__ == "__main__":  # the service part alone: python -m par4_ros.benchmarks.kinematics
     for figure in service_figures():
         print(f"{figure.name}: {figure.value:.6g} {figure.unit}")
