@@ -4,9 +4,11 @@
 # lost first messages); an empty entry means "take the type from the ROS graph once it appears".
 /**:
   ros__parameters:
-    topics: [joint_states, joint_trajectory, reference_pose, tcp_pose, drive_states, cycle_events, cycle_metrics]
+    topics: [joint_states, playback_time, joint_trajectory, reference_pose, tcp_pose, drive_states, cycle_events,
+             cycle_metrics]
     topic_types:
       - sensor_msgs/msg/JointState
+      - sensor_msgs/msg/TimeReference
       - trajectory_msgs/msg/JointTrajectory
       - geometry_msgs/msg/PoseStamped
       - geometry_msgs/msg/PoseStamped

@@ -8,12 +8,15 @@ Inputs, by topic (relative names, found under any one namespace of the bag):
 - joint_states (sensor_msgs/JointState): the measured joints (effort = measured torque, if given);
 - drive_states (par4_msgs/DriveState, optional): each drive's following_error and the bridge's
   playback_delay (its trajectory clock pauses when the SYNC loop misses periods, so plan time p plays
-  at wall time p + playback_delay).
+  at wall time p + playback_delay);
+- playback_time (sensor_msgs/TimeReference, optional): for each joint_states stamp (header.stamp), the
+  plan-clock time of that measurement (time_ref), published by the bridge with every joint_states.
 
-Alignment. With playback_delay in drive_states ("playback_delay" alignment) every measured sample at
-wall time t is compared with the plan at p = t - d(t), d the delay in force then (piecewise constant,
-held from the drive_states stream; each step is placed at the stall, the largest gap of joint_states
-between the drive states before and after it). The cycle marks (the trajectory node's estimates of
+Alignment. With playback_time or playback_delay in drive_states ("playback_delay" alignment) every
+measured sample at wall time t is compared with the plan at p = t - d(t), d the delay in force then:
+exactly per sample from playback_time where recorded; else piecewise constant, held from the
+drive_states stream, each step placed at the stall, the largest gap of joint_states between the drive
+states before and after it. The cycle marks (the trajectory node's estimates of
 wall times) go to the plan's clock the same way and snap to the plan's own cycle boundaries (each
 trajectory's start plus whole planned durations). Without it ("constant" alignment, bags of other
 software or older ones) measured and planned are compared at the same instant, as before.
@@ -43,7 +46,7 @@ CYCLE_START, CYCLE_END, RUN_END = 1, 2, 3
 PLAN_TOPICS = ("joint_trajectory", "reference_pose")
 REQUIRED = ("cycle_events", "joint_states")
 TOPICS = ("cycle_events", "joint_states", "joint_trajectory", "reference_pose", "tcp_pose", "cycle_metrics",
-          "drive_states")
+          "drive_states", "playback_time")
 ALIGN_PLAYBACK, ALIGN_CONSTANT = "playback_delay", "constant"
 RESIDUAL_LEAD = 0.020  # s: how far ahead of the plan measured samples may seem once the delay is out
 
@@ -95,6 +98,7 @@ class RunData:
     namespace: str
     reported_metrics: dict[int, dict[str, float]] = field(default_factory=dict)
     drives: DriveStates | None = None
+    playback: "DelaySteps | None" = None  # the delay of every measured SYNC, from playback_time
 
 
 def _stamp(header, fallback_ns: int) -> float:
@@ -184,7 +188,25 @@ def load_run(path: str | pathlib.Path, namespace: str | None = None, model: Par4
         reported[int(msg.cycle_index)] = {"cycle_time": float(msg.cycle_time),
                                           "planned_cycle_time": float(msg.planned_cycle_time)}
     drives = _drive_states(data.get(topics.get("drive_states", ""), []))
-    return RunData(plan, measured, marks, chosen_ns, reported, drives)
+    playback = _playback_times(data.get(topics.get("playback_time", ""), []))
+    return RunData(plan, measured, marks, chosen_ns, reported, drives, playback)
+
+
+def _playback_times(items) -> "DelaySteps | None":
+    """The delay stamp - time_ref of each playback_time message, as steps from its stamp on."""
+    rows = sorted((_stamp(item.message.header, item.log_time_ns), _stamp_of(item.message.time_ref))
+                  for item in items)
+    if len(rows) < 2:
+        return None
+    array = np.asarray(rows, dtype=float)
+    delay = array[:, 0] - array[:, 1]
+    if not np.all(np.isfinite(delay)):
+        raise AnalysisError("playback_time: non-finite times")
+    return DelaySteps(array[:, 0], delay)
+
+
+def _stamp_of(time_msg) -> float:
+    return int(time_msg.sec) + int(time_msg.nanosec) * 1e-9
 
 
 def _drive_states(items) -> DriveStates | None:
@@ -597,7 +619,12 @@ def analyze(run: RunData, model: Par4Model | None = None, dynamics=None,
 
     # Measured samples on the plan's clock.
     drives = run.drives
-    if drives is not None and drives.playback_delay is not None:
+    if run.playback is not None and run.playback.time[0] <= measured.t[-1] and run.playback.time[-1] >= measured.t[0]:
+        alignment = ALIGN_PLAYBACK
+        steps = run.playback
+        d_meas = steps.at(measured.t)
+        marks = _plan_clock_marks(run.cycles, steps, plan)
+    elif drives is not None and drives.playback_delay is not None:
         alignment = ALIGN_PLAYBACK
         steps = delay_steps(drives, measured.t)
         d_meas = steps.at(measured.t)

@@ -27,8 +27,8 @@ COLUMNS = (("cycle", "index", "{:d}"), ("planned s", "planned_cycle_time", "{:.4
 SCALE = {"max_joint_tracking_error": 1e3, "max_tool_tracking_error": 1e3, "tracking_delay": 1e3, "overshoot": 1e3,
          "playback_delay_added": 1e3, "max_following_error": 1e3}
 ALIGNMENT_TEXT = {
-    "playback_delay": "measured samples on the plan's clock with the bridge's playback_delay from drive_states "
-                      "(measured s: plan clock; wall s: with the bridge's pauses)",
+    "playback_delay": "measured samples on the plan's clock with the bridge's playback delay (per sample from "
+                      "playback_time, else from drive_states) (measured s: plan clock; wall s: with the bridge's pauses)",
     "constant": "measured and planned compared at the same instant (no playback_delay in the bag; "
                 "wall s = measured s)",
 }

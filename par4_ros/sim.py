@@ -19,11 +19,12 @@ import time
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 from .codes import Code  # noqa: E402
-from .config import config_path  # noqa: E402
+from .config import config_path, load_parameters  # noqa: E402
 from .processes import ManagedProcess, executable_path, ros_args  # noqa: E402
 
 PAPER_FAST_CYCLE_S = 0.28
 NODES = ("kinematics", "trajectory", "can_bridge", "cycle_recorder")
+RECORDED_ONLY = ("cycle_events", "cycle_metrics", "playback_time")  # topics only the recorder subscribes
 CONFIG_FILES = ("par4.yaml", "trajectory.yaml", "can.yaml", "recorder.yaml")
 
 
@@ -105,6 +106,13 @@ def operate(args, namespace: str) -> dict:
         action = ActionClient(node, RunCycles, "run_cycles")
         if not action.wait_for_server(timeout_sec=args.timeout):
             raise RuntimeError("run_cycles action server not available")
+        # The run's first events are published once: start only when the recorder is listening.
+        recorded = [name for name in RECORDED_ONLY if name in load_parameters(name="recorder.yaml").get("topics", [])]
+        deadline = time.monotonic() + args.timeout
+        while not all(node.count_subscribers(name) > 0 for name in recorded):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"cycle_recorder not subscribed to {', '.join(recorded)}")
+            time.sleep(0.05)
         goal = RunCycles.Goal(cycle=CycleSpec(type=CycleSpec.TYPE_ADEPT, clearance_height=args.clearance),
                               limits=MotionLimits(max_speed=args.speed, max_acceleration=args.acceleration),
                               cycles=args.cycles)

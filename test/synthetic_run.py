@@ -89,7 +89,7 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
     shape = path_shape or SyntheticPath()
     store = typestore(delay_field)
     clock = BridgeClock(t_start, stalls)
-    if stalls and "drive_states" not in topics:
+    if stalls and "drive_states" not in topics and "playback_time" not in topics:
         topics = (*topics, "drive_states")
     T = store.types
     Header = T["std_msgs/msg/Header"]
@@ -103,7 +103,8 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
                  "joint_trajectory": "trajectory_msgs/msg/JointTrajectory",
                  "reference_pose": "geometry_msgs/msg/PoseStamped",
                  "joint_states": "sensor_msgs/msg/JointState",
-                 "drive_states": "par4_msgs/msg/DriveState"}
+                 "drive_states": "par4_msgs/msg/DriveState",
+                 "playback_time": "sensor_msgs/msg/TimeReference"}
         for ns in (namespace, *extra_namespaces):
             for rel in topics:
                 conns[(ns, rel)] = writer.add_connection(f"{ns}/{rel}", types[rel], typestore=store)
@@ -150,10 +151,14 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
         X_meas = measured_pose(p_meas, starts, shape, delay, bump, bump_width)
         q_meas = kinematics.inverse(X_meas).q
         JointState = T["sensor_msgs/msg/JointState"]
+        TimeReference = T["sensor_msgs/msg/TimeReference"]
         for i, t in enumerate(t_meas):
             add("joint_states", t, JointState(header=Header(stamp=_time(store, t), frame_id=""), name=joint_names,
                                              position=q_meas[i].copy(), velocity=np.zeros(4),
                                              effort=np.zeros(0)))
+            # the bridge's plan-clock time of each measurement, stamped as the joint state
+            add("playback_time", t, TimeReference(header=Header(stamp=_time(store, t), frame_id=""),
+                                                  time_ref=_time(store, float(p_meas[i])), source="synthetic"))
         t_drive = np.arange(starts[0] - 0.043, t_meas[-1], 0.020)
         t_drive = t_drive[~clock.stalled(t_drive)]
         p_drive = clock.plan_time(t_drive)

@@ -306,6 +306,26 @@ def test_stalled_run_recovers_the_true_tracking_error_and_cycle_times(stalled, k
     assert result.summary["wall_cycle_time_mean"] > result.summary["cycle_time_mean"] + 0.05
 
 
+def test_playback_time_alone_puts_every_sample_on_the_plan_clock(tmp_path, kinematics):
+    """playback_time (the bridge's plan-clock time of each joint state) aligns without drive_states:
+    the per-sample delay equals the bridge's, and the true tracking errors and cycle times come back."""
+    from par4_ros.analysis import analyze, load_run
+
+    path = tmp_path / "playback_time_run"
+    truth = write_run(path, kinematics, cycles=3, delay=LAG, stalls=STALLS,
+                      topics=("cycle_events", "joint_trajectory", "joint_states", "playback_time"))
+    run = load_run(path)
+    assert run.drives is None and run.playback is not None
+    assert run.playback.at(run.measured.t) == pytest.approx(truth["clock"].delay(run.measured.t), abs=1e-9)
+    result = analyze(run)
+    assert result.alignment == "playback_delay"
+    for cycle, true in zip(result.cycles, _truth_per_cycle(truth, kinematics), strict=True):
+        assert cycle.max_joint_tracking_error == pytest.approx(true["joint_max"], rel=1e-2)
+        assert cycle.rms_tool_tracking_error == pytest.approx(true["tool_rms"], rel=1e-2)
+        assert cycle.cycle_time == pytest.approx(true["cycle_time"], abs=1e-6)
+        assert cycle.wall_cycle_time == pytest.approx(true["wall_cycle_time"], abs=1e-6)
+
+
 def test_cycle_starts_snap_to_the_plan_despite_a_stale_estimate(stalled):
     _, truth, result = stalled
     # Cycle 1's start event was stamped without the stall just before it: mapped back with the

@@ -11,7 +11,7 @@ from drives_fixtures import quintic_move, wait_until
 from helpers import wait_for
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import JointState, TimeReference
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -29,8 +29,9 @@ class Client:
     def __init__(self, executor, namespace):
         self.node = Node(f"can_bridge_test_client_{namespace}", namespace=namespace)
         self.lock = threading.Lock()
-        self.joint_states, self.drive_states, self.diagnostics = [], {}, []
+        self.joint_states, self.drive_states, self.diagnostics, self.playback_times = [], {}, [], []
         self.node.create_subscription(JointState, "joint_states", self._joint_state, 50)
+        self.node.create_subscription(TimeReference, "playback_time", self._playback_time, 50)
         self.node.create_subscription(DriveState, "drive_states", self._drive_state, 50)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._diagnostic, 50)
         self.trajectory_pub = self.node.create_publisher(JointTrajectory, "joint_trajectory", 10)
@@ -40,6 +41,10 @@ class Client:
     def _joint_state(self, msg):
         with self.lock:
             self.joint_states.append(msg)
+
+    def _playback_time(self, msg):
+        with self.lock:
+            self.playback_times.append(msg)
 
     def _drive_state(self, msg):
         with self.lock:
@@ -239,3 +244,36 @@ def test_joint_states_are_stamped_with_the_sync_their_positions_answer(bridge_no
         # reads its clock just before the send, the bus stamps the frame in it).
         assert len(set(answered)) == 1 and abs(stamp - answered[0]) <= 0.25 * period, (stamp, answered)
     assert checked > 20, checked  # the move: about 0.4 s at 200 Hz
+
+
+def test_playback_time_gives_each_joint_state_its_plan_clock_time(bridge_node):
+    """Each joint_states has a playback_time with its stamp and time_ref = stamp - the stream's delay at
+    that SYNC: from 0 when the trajectory starts, growing by each pause of the trajectory clock (as for
+    missed periods), never shrinking while it plays."""
+    node, client, _ = bridge_node
+    assert wait_until(lambda: client.latest_position() is not None, 5.0)
+    ok, message = node.master.enable()
+    assert ok, message
+    master = node.master
+    t, p, v, a = quintic_move(master.commanded.copy(), [0.2, -0.1, 0.15, -0.1], 0.6)
+    submitted = time.time()  # the node's ROS clock is the system clock (no sim time)
+    code, text = master.submit_trajectory(t, p, v, a)
+    assert code == 1, text
+    time.sleep(0.2)
+    with master.lock:
+        before = master.player.stream_delay
+        master.player.shift(0.05)  # what a stall of 25 periods does to the trajectory clock
+    assert wait_until(lambda: np.allclose(client.latest_position(), p[-1], atol=2e-3), 5.0)
+    with client.lock:
+        states, references = list(client.joint_states), list(client.playback_times)
+
+    def ns(stamp):
+        return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+    delays = {ns(r.header.stamp): (ns(r.header.stamp) - ns(r.time_ref)) * 1e-9 for r in references}
+    assert sum(ns(m.header.stamp) in delays for m in states) >= len(states) - 1  # the first may predate us
+    during = [delays[ns(m.header.stamp)] for m in states
+              if ns(m.header.stamp) in delays and ns(m.header.stamp) > (submitted + 0.01) * 1e9]
+    assert len(during) > 50
+    assert all(later >= earlier - 1e-9 for earlier, later in zip(during, during[1:])), np.round(during, 4)
+    assert during[0] < 0.05 and during[-1] >= before + 0.05 - 1e-9

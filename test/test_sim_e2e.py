@@ -20,8 +20,8 @@ from par4_ros.processes import executable_path
 # scheduling stall of the machine, so a failed end-to-end run is tried again (twice at most).
 pytestmark = pytest.mark.flaky(reruns=2)
 
-TOPICS = ("joint_states", "joint_trajectory", "reference_pose", "tcp_pose", "drive_states", "cycle_events",
-          "cycle_metrics")
+TOPICS = ("joint_states", "playback_time", "joint_trajectory", "reference_pose", "tcp_pose", "drive_states",
+          "cycle_events", "cycle_metrics")
 
 
 def run_sim(out: pathlib.Path, cycles: int, namespace: str = "", extra=(), env=None):
@@ -77,9 +77,15 @@ def check_run(out: pathlib.Path, output: str, code: int, cycles: int, namespace:
     # time, so the stamps strictly increase (a second publisher on this topic would interleave).
     assert 0.25 * 200 * span < len(joint_states) < 1.1 * 200 * span + 10
     assert all(later > earlier for earlier, later in zip(stamps, stamps[1:]))
-    # At most one pose per joint state of this stack: another stack's joint states would double it
-    # (under load the kinematics node may skip some, and the recorder matches topics one by one).
-    assert 0 < len(topic(messages, namespace, "tcp_pose")) < 1.1 * len(joint_states) + 20
+    # Each pose carries the stamp of the joint state it was computed from: while both topics were being
+    # recorded (the recorder matches them one by one), every pose belongs to one of this stack's joint
+    # states (another stack's would not: its SYNCs come at other instants), at most one pose each.
+    ns_stamp = {m.message.header.stamp.sec * 1_000_000_000 + m.message.header.stamp.nanosec for m in joint_states}
+    poses = [m.message.header.stamp.sec * 1_000_000_000 + m.message.header.stamp.nanosec
+             for m in topic(messages, namespace, "tcp_pose")]
+    window = [stamp for stamp in poses if min(ns_stamp) <= stamp <= max(ns_stamp)]
+    assert len(window) > 0.5 * len(poses) > 0
+    assert set(window) <= ns_stamp and len(window) == len(set(window))
     return metrics
 
 

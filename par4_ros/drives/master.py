@@ -218,6 +218,7 @@ class Measurement:
     position: np.ndarray
     velocity: np.ndarray
     torque: np.ndarray
+    playback_delay: float = 0.0  # s: the trajectory stream's delay at that SYNC (plan time = time - it)
 
 
 @dataclass
@@ -301,6 +302,7 @@ class DriveMaster:
         # sent before its receive time, however late the receive thread gets to it. About a second of
         # them, so a receive thread that catches up after a long stall still pairs its frames right.
         self._sync_stamps: collections.deque = collections.deque(maxlen=1024)
+        self._sync_delays: collections.deque = collections.deque(maxlen=1024)  # (tick, stream delay)
         # The newest complete set of TPDOs (every drive's answers to one SYNC); see _collect.
         self.measurement: Optional[Measurement] = None
         self._set_all = frozenset((k, pdo) for k in range(n) for pdo in (0, 1))
@@ -790,8 +792,18 @@ class DriveMaster:
         self._set_missing.discard((k, pdo))
         if not self._set_missing:
             q, qd, tau = self._set_values
-            self.measurement = Measurement(tick, self._set_time, q, qd, tau)
+            self.measurement = Measurement(tick, self._set_time, q, qd, tau, self._delay_at_tick(tick))
             self._set_missing = None
+
+    def _delay_at_tick(self, tick: int) -> float:
+        """The stream delay recorded when SYNC `tick` went out (ticks are consecutive in the deque)."""
+        delays = self._sync_delays
+        if not delays:
+            return self.player.stream_delay
+        index = tick - delays[0][0]
+        if 0 <= index < len(delays) and delays[index][0] == tick:
+            return delays[index][1]
+        return self.player.stream_delay  # older than the history: the best there is
 
     def _malformed(self) -> None:
         with self.lock:
@@ -883,6 +895,7 @@ class DriveMaster:
                 self._latch(cause)
             # As late as possible before the send: this is the drives' measurement instant too.
             self._sync_stamps.append((self.clock(), self._tick))
+            self._sync_delays.append((self._tick, self.player.stream_delay))
         try:
             self._send(SYNC_COB_ID, b"")
         except can.CanError as error:

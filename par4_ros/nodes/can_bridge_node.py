@@ -2,7 +2,8 @@
 mode (simulated on python-can's virtual bus by default), driven by par4_ros.drives.DriveMaster.
 
 Subscribes joint_trajectory (trajectory_msgs/JointTrajectory) and plays it on its own clock; publishes
-joint_states, drive_states (par4_msgs/DriveState, one per drive), /diagnostics (one status per drive and
+joint_states, playback_time (sensor_msgs/TimeReference: each joint_states' plan-clock time), drive_states
+(par4_msgs/DriveState, one per drive), /diagnostics (one status per drive and
 one for the bus); joint_states (each a complete set of the drives' answers to one SYNC, published when
 there is a newer one) and drive_states are stamped with the measurement time, that SYNC's, on the
 node's ROS clock; services enable, disable, halt (quick stop), reset_fault (std_srvs/Trigger). The
@@ -22,7 +23,7 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.time import Time
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import JointState, TimeReference
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
@@ -94,6 +95,9 @@ class CanBridgeNode(Node):
         timers = ReentrantCallbackGroup()
         self.joint_states_pub = self.create_publisher(JointState, "joint_states", 10)
         self.drive_states_pub = self.create_publisher(DriveState, "drive_states", 10)
+        # With each joint_states: the plan-clock time of that measurement (stamp minus the stream's delay
+        # at its SYNC), so an analysis puts every sample on the plan's clock exactly, pauses included.
+        self.playback_time_pub = self.create_publisher(TimeReference, "playback_time", 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(JointTrajectory, "joint_trajectory", self._on_trajectory, 10,
                                  callback_group=ReentrantCallbackGroup())
@@ -256,6 +260,11 @@ class CanBridgeNode(Node):
         if all(math.isfinite(v) for v in message.position):
             self.joint_states_pub.publish(message)
             self._last_joint_tick = measured.tick
+            reference = TimeReference(source="can_bridge plan clock")
+            reference.header.stamp = message.header.stamp
+            stamp_ns = message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
+            reference.time_ref = Time(nanoseconds=max(0, stamp_ns - int(round(measured.playback_delay * 1e9)))).to_msg()
+            self.playback_time_pub.publish(reference)
 
     def _publish_drive_states(self) -> None:
         snapshot = self.master.snapshot()
