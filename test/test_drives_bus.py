@@ -403,7 +403,8 @@ def test_a_silent_bus_is_found_within_the_bounds():
             assert cause is not None, master.faults
             assert tick - frozen_at <= n + 4, (tick, frozen_at)  # SYNCs sent: stalls add none
             silence, _ = heartbeat_silence_at_latch(master, drive.node_id)
-            assert timeout < silence <= timeout + 2 * period + delays.total(), (silence, delays.total())
+            # + half a period: on a silent bus the horizon moves on at the end of each receive wait
+            assert timeout < silence <= timeout + 2.5 * period + delays.total(), (silence, delays.total())
 
 
 def test_emcy_quick_stops_all_drives_and_recovers():
