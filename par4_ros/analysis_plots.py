@@ -18,6 +18,17 @@ def _pyplot():
     return plt
 
 
+def _save(plt, figure, axis, path: pathlib.Path, legend: bool = True, **legend_options) -> pathlib.Path:
+    """Every plot's ending: grid, legend (with legend_options), written as PNG, figure closed."""
+    axis.grid(True, alpha=0.3)
+    if legend:
+        axis.legend(loc="best", **legend_options)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
 def _cycle_marks(axis, result: AnalysisResult) -> None:
     for report in result.cycles:
         axis.axvline(report.start, color="0.85", linewidth=0.8, zorder=0)
@@ -49,11 +60,7 @@ def _delay_plot(result: AnalysisResult, path: pathlib.Path) -> pathlib.Path:
     summary = result.summary
     axis.set_title(f"bridge pauses: {summary['playback_delay_added_mean'] * 1e3:.1f} ms added per cycle; "
                    f"wall {summary['wall_cycle_time_mean']:.3f} s vs plan clock {summary['cycle_time_mean']:.3f} s")
-    axis.grid(True, alpha=0.3)
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return _save(plt, figure, axis, path, legend=False)
 
 
 def _axis_plot(result: AnalysisResult, component: int, label: str, path: pathlib.Path) -> pathlib.Path:
@@ -68,12 +75,7 @@ def _axis_plot(result: AnalysisResult, component: int, label: str, path: pathlib
     summary = result.summary
     axis.set_title(f"{label}(t), {summary['cycles']} cycles: planned {summary['planned_cycle_time_mean']:.3f} s, "
                    f"measured {summary['cycle_time_mean']:.3f} s per cycle")
-    axis.grid(True, alpha=0.3)
-    axis.legend(loc="best")
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return _save(plt, figure, axis, path)
 
 
 def _torque_plot(result: AnalysisResult, path: pathlib.Path) -> pathlib.Path:
@@ -95,12 +97,7 @@ def _torque_plot(result: AnalysisResult, path: pathlib.Path) -> pathlib.Path:
     title = "motor torques along the plan (dashed: limits"
     title += ", dotted: measured effort)" if result.measured.effort is not None else ")"
     axis.set_title(title)
-    axis.grid(True, alpha=0.3)
-    axis.legend(loc="best", fontsize="small")
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return _save(plt, figure, axis, path, fontsize="small")
 
 
 def _path_plot(result: AnalysisResult, path: pathlib.Path) -> pathlib.Path:
@@ -113,12 +110,7 @@ def _path_plot(result: AnalysisResult, path: pathlib.Path) -> pathlib.Path:
     axis.set_ylabel("z (mm)")
     axis.set_aspect("equal", adjustable="datalim")
     axis.set_title(f"tool path in the x-z plane (overshoot max {result.summary['overshoot_max'] * 1e3:.2f} mm)")
-    axis.grid(True, alpha=0.3)
-    axis.legend(loc="best")
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return _save(plt, figure, axis, path)
 
 
 def write_plots(result: AnalysisResult, out_dir: str | pathlib.Path) -> dict[str, pathlib.Path]:

@@ -107,7 +107,8 @@ def operate(args, namespace: str) -> dict:
         if not action.wait_for_server(timeout_sec=args.timeout):
             raise RuntimeError("run_cycles action server not available")
         # The run's first events are published once: start only when the recorder is listening.
-        recorded = [name for name in RECORDED_ONLY if name in load_parameters(name="recorder.yaml").get("topics", [])]
+        configured = load_parameters(name="recorder.yaml").get("topics", [])
+        recorded = [name for name in RECORDED_ONLY if name in configured]
         deadline = time.monotonic() + args.timeout
         while not all(node.count_subscribers(name) > 0 for name in recorded):
             if time.monotonic() > deadline:

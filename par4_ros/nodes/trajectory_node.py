@@ -68,12 +68,12 @@ NODE_NAME = "trajectory"
 ROBOT_PREFIXES = ("geometry.", "limits.", "dynamics.", "joint_names", "base_frame", "tool_frame")
 OWN_PREFIXES = ("motion.", "cycle.", "approach.", "timing.", "tolerances.")
 
+# The tool point's limits, for the cycles (motion.*) and the approach moves (approach.*) alike.
+TOOL_LIMIT_RANGES = {"max_speed": (1e-3, 20.0), "max_acceleration": (1e-2, 2000.0), "max_jerk": (1.0, 1e7)}
 RANGES = {
     **MODEL_RANGES,
     **DYNAMICS_RANGES,
-    "motion.max_speed": (1e-3, 20.0),
-    "motion.max_acceleration": (1e-2, 2000.0),
-    "motion.max_jerk": (1.0, 1e7),
+    **{f"{group}.{name}": limits for group in ("motion", "approach") for name, limits in TOOL_LIMIT_RANGES.items()},
     "motion.max_yaw_rate": (1e-2, 500.0),
     "motion.max_yaw_acceleration": (1e-1, 1e6),
     "motion.max_yaw_jerk": (1.0, 1e8),
@@ -85,9 +85,6 @@ RANGES = {
     "cycle.rotation": (-2 * math.pi, 2 * math.pi),
     "cycle.dwell_time": (0.0, 60.0),
     "cycle.max_cycles": (1, 100_000_000),
-    "approach.max_speed": (1e-3, 20.0),
-    "approach.max_acceleration": (1e-2, 2000.0),
-    "approach.max_jerk": (1.0, 1e7),
     "timing.sample_period": (2e-4, 0.05),
     "timing.check_period": (1e-4, 0.01),
     "timing.start_delay": (0.01, 10.0),
