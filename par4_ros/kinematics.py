@@ -234,7 +234,7 @@ class Par4Kinematics:
         """Closed-form IK in the elbows-out working mode, with a status code per pose."""
         X, single = _as_batch(X, "X")
         if single:
-            q, code, margin, _ = self._inverse_scalar(*X[0].tolist())
+            q, code, margin = self.inverse_one(*X[0].tolist())
             return IKResult(np.array(q), np.array(code), np.array(margin))
         n = X.shape[0]
         q = np.empty((n, N_CHAINS))
@@ -245,6 +245,12 @@ class Par4Kinematics:
                 block = slice(start, min(start + _CHUNK, n))
                 q[block], code[block], margin[block] = self._inverse_block(X[block])
         return IKResult(q, code, margin)
+
+    def inverse_one(self, x: float, y: float, z: float, phi: float) -> tuple[list[float], int, float]:
+        """IK of one pose in plain floats: (q, code, margin), as inverse() gives for a (4,) pose, without
+        its array wrapping (a service answering one pose spends its time here, not in numpy)."""
+        q, code, margin, _ = self._inverse_scalar(float(x), float(y), float(z), float(phi))
+        return q, code, margin
 
     def _inverse_block(self, X: np.ndarray):
         parts = self._inverse_parts(X)

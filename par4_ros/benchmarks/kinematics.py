@@ -137,34 +137,33 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
             msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = x, y, z
             msg.pose.orientation.z, msg.pose.orientation.w = math.sin(phi / 2), math.cos(phi / 2)
             requests.append(SolveIK.Request(poses=[msg]))
+        if not floor.wait_for_service(timeout_sec=10.0):
+            raise RuntimeError(f"echo server did not come up: {floor_process.tail()}")
         for request in requests[:100]:  # warm-up: discovery, first-call allocations
             call(single, request)
-        rounds_ms = []
-        for _ in range(rounds):
+            call(floor, request)
+
+        def round_ms(client, check: bool) -> np.ndarray:
             latencies = []
             for request in requests:
                 start = time.perf_counter()
-                response = call(single, request)
+                response = call(client, request)
                 latencies.append(time.perf_counter() - start)
-                if len(response.codes) != 1:
+                if check and len(response.codes) != 1:
                     raise RuntimeError("solve_ik answered without a code")
-            rounds_ms.append(np.array(latencies) * 1e3)
+            return np.array(latencies) * 1e3
+
+        # Node and floor rounds alternate, so both see the same minutes of this shared VM.
+        rounds_ms, floor_rounds_ms = [], []
+        for _ in range(rounds):
+            rounds_ms.append(round_ms(single, check=True))
+            floor_rounds_ms.append(round_ms(floor, check=False))
         # As for the core figures: the round least disturbed by other processes on this shared VM
         # (lowest median) gives both percentiles; every round is listed in the note.
         latencies_ms = min(rounds_ms, key=lambda r: float(np.percentile(r, 50)))
         all_rounds = ", ".join(f"{np.percentile(r, 50):.3f}/{np.percentile(r, 99):.3f}" for r in rounds_ms)
-        if not floor.wait_for_service(timeout_sec=10.0):
-            raise RuntimeError(f"echo server did not come up: {floor_process.tail()}")
-        for request in requests[:100]:
-            call(floor, request)
-        floor_p50 = math.inf
-        for _ in range(rounds):
-            latencies = []
-            for request in requests:
-                start = time.perf_counter()
-                call(floor, request)
-                latencies.append(time.perf_counter() - start)
-            floor_p50 = min(floor_p50, float(np.percentile(latencies, 50)) * 1e3)
+        floor_p50 = min(float(np.percentile(r, 50)) for r in floor_rounds_ms)
+        floor_rounds = ", ".join(f"{np.percentile(r, 50):.3f}" for r in floor_rounds_ms)
         flat = array.array("d", _workspace_poses(1000, seed=4).ravel().tobytes())
         batch_request = SolveIKBatch.Request(poses=flat)
         for _ in range(5):
@@ -186,13 +185,14 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
     note = (f"one pose per SolveIK call, the least disturbed of {rounds} rounds of {calls} calls (p50/p99 ms of each: "
             f"{all_rounds}), {machine}, client in the benchmark process, node in another "
             "(Fast DDS, localhost), client node without parameter services, spin_once loop; the node's services on "
-            "their own node and SingleThreadedExecutor")
+            "their own node, answered by a ServiceLoop")
     return [
         Figure("ik_service_p50_ms", float(np.percentile(latencies_ms, 50)), "ms", note),
         Figure("ik_service_p99_ms", float(np.percentile(latencies_ms, 99)), "ms", note),
         Figure("ik_service_floor_p50_ms", floor_p50, "ms",
-               "the same client and rounds against a SolveIK service that does nothing (a lean rclpy node, "
-               "SingleThreadedExecutor, in another process): what rclpy and Fast DDS cost here on their own"),
+               "the same client against a SolveIK service that does nothing (a lean rclpy node, the same "
+               f"ServiceLoop, in another process), rounds alternating with the node's (p50 ms of each: {floor_rounds}): "
+               "what rclpy and Fast DDS cost here on their own"),
         Figure("ik_service_batch1000_ms", float(statistics.median(batch_ms)), "ms",
                "SolveIKBatch with 1000 poses, median of 100 calls, same set-up"),
     ]
@@ -203,22 +203,29 @@ def run() -> list[Figure]:
 
 
 def _echo_server() -> None:
-    """A SolveIK server that answers with an empty response: the floor of the service figures."""
+    """A SolveIK server that answers with an empty response, served as the node serves its own (a
+    ServiceLoop): the floor of the service figures."""
+    import threading
+
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from par4_msgs.srv import SolveIK
+
+    from ..nodes.service_loop import ServiceLoop
 
     rclpy.init()
     node = rclpy.create_node("bench_echo", start_parameter_services=False)
     node.create_service(SolveIK, "solve_ik", lambda request, response: response)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
+    loop = ServiceLoop(node).start()
+    stopped = threading.Event()
+    node.context.on_shutdown(stopped.set)  # rclpy's SIGINT/SIGTERM handlers shut the context down
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stopped.wait(0.5):
+            pass
+    except KeyboardInterrupt:
         pass
     finally:
+        loop.stop()
         rclpy.try_shutdown()
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 import math
 import os
 import sys
-import threading
 from typing import Any, Callable, Iterable, Mapping
 
 # The simulated robot's default: discovery stays on this host unless the user widened it.
@@ -27,6 +26,7 @@ from par4_msgs.msg import ErrorCode  # noqa: E402
 
 from ..codes import Code  # noqa: E402
 from ..config import flatten, unflatten  # noqa: E402
+from .service_loop import ServiceLoop  # noqa: E402
 
 
 def declare_config_parameters(node: Node, params: Mapping[str, Any],
@@ -77,16 +77,19 @@ TILT_TOLERANCE = 1e-6
 def pose_to_x(position, orientation) -> tuple[tuple[float, float, float, float] | None, Code, str]:
     """(x, y, z, yaw) of a position and quaternion, or (None, code, message) for NaN/inf, a non-unit
     quaternion, or one that tilts the tool (a Par4 only yaws about z)."""
-    values = (position.x, position.y, position.z, orientation.x, orientation.y, orientation.z, orientation.w)
-    if not all(math.isfinite(v) for v in values):
-        return None, Code.INVALID_INPUT, "pose contains NaN or infinity"
-    norm = math.sqrt(sum(v * v for v in values[3:]))
+    x, y, z = position.x, position.y, position.z
+    qx, qy, qz, qw = orientation.x, orientation.y, orientation.z, orientation.w
+    # Written out, not as generators: a single IK request spends a good part of its time here.
+    if not math.isfinite(x + y + z + qx + qy + qz + qw):  # NaN or inf in any term (or an overflowing sum)
+        if not all(math.isfinite(v) for v in (x, y, z, qx, qy, qz, qw)):
+            return None, Code.INVALID_INPUT, "pose contains NaN or infinity"
+    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if abs(norm - 1.0) > UNIT_TOLERANCE:
         return None, Code.INVALID_INPUT, f"orientation quaternion is not unit (norm {norm:.9g})"
-    if math.hypot(orientation.x, orientation.y) > TILT_TOLERANCE:
+    if math.hypot(qx, qy) > TILT_TOLERANCE:
         return None, Code.TILTED_ORIENTATION, ("orientation tilts the tool (quaternion x, y = "
-                                               f"{orientation.x:.3g}, {orientation.y:.3g}); a Par4 only yaws about z")
-    return (position.x, position.y, position.z, 2.0 * math.atan2(orientation.z, orientation.w)), Code.SUCCESS, ""
+                                               f"{qx:.3g}, {qy:.3g}); a Par4 only yaws about z")
+    return (x, y, z, 2.0 * math.atan2(qz, qw)), Code.SUCCESS, ""
 
 
 def yaw_quaternion(phi: float) -> tuple[float, float, float, float]:
@@ -119,22 +122,16 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, ex
 
     rclpy.init installs handlers for both signals (SignalHandlerOptions.ALL): they shut the context
     down, which ends spin(), and the node's close() then releases its resources. Nodes listed in the
-    node's `dedicated_nodes` get a single-threaded executor each, in a thread of their own.
+    node's `service_nodes` carry services only: each is served by a ServiceLoop in a thread of its own.
     """
     rclpy.init(args=sys.argv if args is None else args)
     node = None
     executor = make_executor(executor, num_threads)
-    dedicated: list[tuple[SingleThreadedExecutor, threading.Thread]] = []
+    loops: list[ServiceLoop] = []
     try:
         node = node_factory()
         executor.add_node(node)
-        for extra in getattr(node, "dedicated_nodes", ()):
-            extra_executor = SingleThreadedExecutor()
-            extra_executor.add_node(extra)
-            thread = threading.Thread(target=_spin_until_shutdown, args=(extra_executor,),
-                                      name=f"spin {extra.get_name()}", daemon=True)
-            thread.start()
-            dedicated.append((extra_executor, thread))
+        loops = [ServiceLoop(extra).start() for extra in getattr(node, "service_nodes", ())]
         _spin_until_shutdown(executor, reraise=True)
     except KeyboardInterrupt:  # during the node's construction
         pass
@@ -142,9 +139,8 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, ex
         close = getattr(node, "close", None)
         if callable(close):
             close()  # nodes that own resources (bus, bag) release them before the context goes
-        for extra_executor, thread in dedicated:
-            extra_executor.shutdown(timeout_sec=1.0)  # also ends its spin
-            thread.join(timeout=2.0)
+        for loop in loops:
+            loop.stop()
         executor.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()

@@ -6,9 +6,9 @@ publishes tcp_pose (geometry_msgs/PoseStamped, frame par4_base, the JointState's
 Parameters: geometry.* and limits.* of config/par4.yaml (plus joint_names, base_frame, tool_frame);
 updates are validated by building a new model, and a rejected update keeps the last good one.
 
-The five services live on a companion node `<name>_services` (same namespace, no parameters of its own)
-spun by an executor of its own: a request then waits on a set of five services only, not behind the
-parameter services and joint_states of the main node, which saves about 0.1 ms per call here.
+The five services live on a companion node `<name>_services` (same namespace, no parameters of its own),
+served by a ServiceLoop in a thread of its own: a request waits on a set of services only, not behind the
+parameter services and joint_states of the main node, and skips the executor's per-request work.
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
@@ -111,14 +111,13 @@ class KinematicsNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.service_node = self._create_service_node()
-        self.dedicated_nodes = (self.service_node,)  # run_node spins each on an executor of its own
-        services = ReentrantCallbackGroup()
+        self.service_nodes = (self.service_node,)  # run_node serves each with a ServiceLoop
         for srv_type, name, callback in ((SolveIK, "solve_ik", self._solve_ik),
                                          (SolveFK, "solve_fk", self._solve_fk),
                                          (SolveIKBatch, "solve_ik_batch", self._solve_ik_batch),
                                          (SolveFKBatch, "solve_fk_batch", self._solve_fk_batch),
                                          (AnalyzePose, "analyze_pose", self._analyze_pose)):
-            self.service_node.create_service(srv_type, name, callback, callback_group=services)
+            self.service_node.create_service(srv_type, name, callback)
         self._tcp_pub = self.create_publisher(PoseStamped, "tcp_pose", QoSProfile(depth=10))
         self.create_subscription(JointState, "joint_states", self._on_joint_states, qos_profile_sensor_data,
                                  callback_group=MutuallyExclusiveCallbackGroup())
@@ -212,7 +211,10 @@ class KinematicsNode(Node):
     def _solve_ik(self, request, response):
         with self._lock:
             model, kin = self.model, self.kin
-        poses = list(request.poses)
+        poses = request.poses
+        if len(poses) == 1:  # the common call: plain floats end to end, no numpy or batch set-up
+            return self._solve_one_ik(poses[0], response, model, kin)
+        poses = list(poses)
         if len(poses) > self._max_batch():
             response.codes = [error_code(Code.INVALID_INPUT, f"{len(poses)} poses exceed max_batch_poses")] * len(poses)
             response.solutions = [JointState() for _ in poses]
@@ -243,6 +245,19 @@ class KinematicsNode(Node):
             solutions[k].header.stamp = pose.header.stamp
         response.solutions = solutions
         response.codes = codes
+        return response
+
+    def _solve_one_ik(self, pose: PoseStamped, response, model: Par4Model, kin: Par4Kinematics):
+        solution = JointState(name=list(model.joint_names))
+        solution.header.stamp = pose.header.stamp
+        X, code, message = self._pose_to_x(pose, model)
+        if X is not None:
+            q, code, margin = kin.inverse_one(*X)
+            message = self._ik_message(kin, X, q, code, margin)
+            if code == Code.SUCCESS:
+                solution.position = q
+        response.solutions = [solution]
+        response.codes = [error_code(code, message)]
         return response
 
     def _solve_fk(self, request, response):
