@@ -2,7 +2,9 @@
 running in another process, called through a real rclpy client.
 
 Goals (issue 3): ik batch >= 2e6 poses/s, ik single <= 20 us, fk single <= 100 us, fk batch >= 1e5/s,
-service p50 <= 0.5 ms and p99 <= 2 ms for one pose, 1000-pose batch <= 10 ms.
+service p50 <= 0.5 ms and p99 <= 2 ms for one pose, 1000-pose batch <= 10 ms. The service goals are
+judged with a plain rclpy client (call_async + spin_once); the figures of par4_ros's own
+KinematicsClient and of a service that does nothing are given beside them.
 """
 from __future__ import annotations
 
@@ -92,6 +94,7 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
     from par4_msgs.srv import SolveIK, SolveIKBatch
     from geometry_msgs.msg import PoseStamped
 
+    from ..nodes.kinematics_client import KinematicsClient
     from ..processes import ManagedProcess, ros_args
 
     machine = _machine()
@@ -153,11 +156,30 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
                     raise RuntimeError("solve_ik answered without a code")
             return np.array(latencies) * 1e3
 
-        # Node and floor rounds alternate, so both see the same minutes of this shared VM.
-        rounds_ms, floor_rounds_ms = [], []
+        # par4_ros's own client (no executor: a wait set of its own) against the same node.
+        direct = KinematicsClient(namespace=namespace, context=context, timeout=5.0)
+        if not direct.wait_for_services(timeout=10.0):
+            raise RuntimeError("KinematicsClient found no services")
+        for request in requests[:100]:
+            direct.call(request)
+
+        def direct_round_ms() -> np.ndarray:
+            latencies = []
+            for request in requests:
+                start = time.perf_counter()
+                direct.call(request)
+                latencies.append(time.perf_counter() - start)
+            return np.array(latencies) * 1e3
+
+        # The rounds alternate, so every kind sees the same minutes of this shared VM.
+        rounds_ms, floor_rounds_ms, direct_rounds_ms = [], [], []
         for _ in range(rounds):
             rounds_ms.append(round_ms(single, check=True))
             floor_rounds_ms.append(round_ms(floor, check=False))
+            direct_rounds_ms.append(direct_round_ms())
+        direct.close()
+        direct_ms = min(direct_rounds_ms, key=lambda r: float(np.percentile(r, 50)))
+        direct_rounds = ", ".join(f"{np.percentile(r, 50):.3f}/{np.percentile(r, 99):.3f}" for r in direct_rounds_ms)
         # As for the core figures: the round least disturbed by other processes on this shared VM
         # (lowest median) gives both percentiles; every round is listed in the note.
         latencies_ms = min(rounds_ms, key=lambda r: float(np.percentile(r, 50)))
@@ -193,6 +215,10 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
                "the same client against a SolveIK service that does nothing (a lean rclpy node, the same "
                f"ServiceLoop, in another process), rounds alternating with the node's (p50 ms of each: {floor_rounds}): "
                "what rclpy and Fast DDS cost here on their own"),
+        Figure("ik_service_direct_client_p50_ms", float(np.percentile(direct_ms, 50)), "ms",
+               "the same calls through par4_ros.nodes.kinematics_client.KinematicsClient (a wait set of its own, no "
+               f"executor), rounds alternating with the others (p50/p99 ms of each: {direct_rounds})"),
+        Figure("ik_service_direct_client_p99_ms", float(np.percentile(direct_ms, 99)), "ms", "same rounds"),
         Figure("ik_service_batch1000_ms", float(statistics.median(batch_ms)), "ms",
                "SolveIKBatch with 1000 poses, median of 100 calls, same set-up"),
     ]

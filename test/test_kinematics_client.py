@@ -1,0 +1,115 @@
+"""KinematicsClient: blocking calls from user code to a real kinematics node (in-process, real rclpy)."""
+import itertools
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+_COUNTER = itertools.count()
+
+
+@pytest.fixture
+def served(executor):
+    from par4_ros.nodes.kinematics_client import KinematicsClient
+    from par4_ros.nodes.kinematics_node import KinematicsNode
+    from par4_ros.nodes.service_loop import ServiceLoop
+
+    namespace = f"/kin_client_test_{next(_COUNTER)}"
+    node = KinematicsNode(namespace=namespace)
+    executor.add_node(node)
+    loop = ServiceLoop(node.service_node).start()
+    client = KinematicsClient(namespace=namespace, timeout=5.0)
+    assert client.wait_for_services(timeout=10.0)
+    yield node, client
+    client.close()
+    loop.stop()
+
+
+def test_single_poses_match_the_core_ik(served):
+    from par4_ros.codes import Code
+
+    node, client = served
+    rng = np.random.default_rng(7)
+    X = np.column_stack([rng.uniform(-0.25, 0.25, (20, 2)), rng.uniform(-0.95, -0.8, 20), rng.uniform(-1.0, 1.0, 20)])
+    for x in X:
+        q, code, message = client.solve_ik_one(*x)
+        expected = node.kin.inverse(x)
+        assert code == int(expected.code) == Code.SUCCESS and message == ""
+        np.testing.assert_allclose(q, expected.q, atol=1e-12)
+
+
+def test_an_unreachable_pose_comes_back_with_its_code_and_no_joints(served):
+    from par4_ros.codes import Code
+
+    _, client = served
+    q, code, message = client.solve_ik_one(0.0, 0.0, -5.0, 0.0)
+    assert code == Code.UNREACHABLE and message
+    assert np.isnan(q).all()
+
+
+def test_batches_round_trip_through_ik_and_fk(served):
+    from par4_ros.codes import Code
+
+    _, client = served
+    rng = np.random.default_rng(8)
+    X = np.column_stack([rng.uniform(-0.2, 0.2, (200, 2)), rng.uniform(-0.95, -0.8, 200), rng.uniform(-1.0, 1.0, 200)])
+    X[3] = [0.0, 0.0, -5.0, 0.0]  # unreachable
+    Q, codes = client.solve_ik_batch(X)
+    assert codes[3] == Code.UNREACHABLE and np.isnan(Q[3]).all()
+    ok = codes == Code.SUCCESS
+    assert ok.sum() == 199
+    X_back, fk_codes = client.solve_fk_batch(Q[ok])
+    assert (fk_codes == Code.SUCCESS).all()
+    np.testing.assert_allclose(X_back, X[ok], atol=1e-9)
+
+
+def test_a_request_the_node_refuses_as_a_whole_raises_with_its_reason(served):
+    _, client = served
+    with pytest.raises(ValueError, match="multiple of 4"):
+        client.solve_ik_batch(np.zeros(5))
+
+
+def test_no_server_times_out_in_about_the_timeout(ros):
+    from par4_ros.nodes.kinematics_client import KinematicsClient, ServiceTimeout
+
+    with KinematicsClient(namespace=f"/nobody_{next(_COUNTER)}", timeout=0.2) as client:
+        start = time.monotonic()
+        with pytest.raises(ServiceTimeout, match="solve_ik"):
+            client.solve_ik_one(0.0, 0.0, -0.9, 0.0)
+        assert 0.2 <= time.monotonic() - start < 1.0
+
+
+def test_close_ends_a_call_that_is_waiting(ros):
+    from par4_ros.nodes.kinematics_client import KinematicsClient
+
+    client = KinematicsClient(namespace=f"/nobody_{next(_COUNTER)}", timeout=30.0)
+    errors = []
+
+    def waiting_call():
+        try:
+            client.solve_ik_one(0.0, 0.0, -0.9, 0.0)
+        except RuntimeError as error:
+            errors.append(error)
+
+    thread = threading.Thread(target=waiting_call)
+    thread.start()
+    time.sleep(0.2)
+    start = time.monotonic()
+    client.close()
+    thread.join(2.0)
+    assert not thread.is_alive() and time.monotonic() - start < 1.0
+    assert errors and "closed" in str(errors[0])
+
+
+def test_bad_arguments_are_refused(ros):
+    from par4_msgs.srv import PlanCycle
+
+    from par4_ros.nodes.kinematics_client import KinematicsClient
+
+    with pytest.raises(ValueError, match="timeout"):
+        KinematicsClient(timeout=math.nan)
+    with KinematicsClient(namespace=f"/nobody_{next(_COUNTER)}") as client:
+        with pytest.raises(TypeError, match="PlanCycle"):
+            client.call(PlanCycle.Request())
