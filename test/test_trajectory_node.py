@@ -48,6 +48,7 @@ class BridgeDouble(Node):
         self.received = []  # every message, for the tests
         self.late = 0
         self.published = []
+        self.silent = False  # True: publish no more joint_states (a bus gone quiet)
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.create_subscription(JointTrajectory, "joint_trajectory", self.on_trajectory, reliable)
         self.pub = self.create_publisher(JointState, "joint_states", qos_profile_sensor_data)
@@ -83,6 +84,8 @@ class BridgeDouble(Node):
         return float(np.max(np.diff(stamps))) if len(stamps) > 1 else 0.0
 
     def tick(self):
+        if self.silent:
+            return
         now = self.get_clock().now()
         t = now.nanoseconds * 1e-9
         self.published.append(t)
@@ -259,6 +262,49 @@ def test_second_goal_is_rejected_with_busy(system):
     move = wait_for(system.move.send_goal_async(MoveTo.Goal()), 10.0)
     assert result_of(move).result.code.val == ErrorCode.BUSY
     assert result_of(first).result.code.val == ErrorCode.SUCCESS  # not preempted
+
+
+def test_joint_states_that_stop_abort_the_goal_with_timed_out(system):
+    handle = wait_for(system.run.send_goal_async(RunCycles.Goal(cycles=20)), 10.0)
+    deadline = time.monotonic() + 10.0
+    while not system.bridge.received and time.monotonic() < deadline:  # moving
+        time.sleep(0.01)
+    time.sleep(0.3)
+    system.bridge.silent = True
+    silent_at = time.monotonic()
+    outcome = result_of(handle)
+    assert outcome.result.code.val == ErrorCode.TIMED_OUT, outcome.result.code.message
+    assert "no joint_states" in outcome.result.code.message
+    timeout = system.node.get_parameter("timing.state_timeout").value
+    # found after the timeout of the node's own running time, then the jerk-limited stop is played
+    assert timeout <= time.monotonic() - silent_at < timeout + 3.0
+    assert len(outcome.result.cycle_times) < 20
+
+
+def test_silence_watch_counts_only_the_time_the_node_ran():
+    from par4_ros.nodes.trajectory_node import SilenceWatch
+
+    period = 0.01
+    watch = SilenceWatch(timeout=0.5, period=period)
+    # messages every tick: never silent
+    assert not any(watch.update(k * period, k * period - 0.002) for k in range(100))
+    # the bus goes quiet at t = 1.0: found after 0.5 s of ticks, not before
+    t, tripped_at = 1.0, None
+    while tripped_at is None and t < 3.0:
+        t += period
+        if watch.update(t, 0.998):
+            tripped_at = t
+    assert tripped_at == pytest.approx(1.5, abs=2 * period)
+    # this process stalls for 1.2 s while messages keep coming (taken only after the stall): no timeout
+    watch = SilenceWatch(timeout=0.5, period=period)
+    for k in range(100):
+        watch.update(k * period, k * period)
+    assert not watch.update(0.99 + 1.2, 0.99)  # the late tick itself counts as 3 periods
+    assert not watch.update(2.2, 2.195)        # then the waiting messages are taken
+    # stalls during a real silence still add up, 3 periods each, to the timeout
+    watch = SilenceWatch(timeout=0.5, period=period)
+    watch.update(0.0, 0.0)
+    assert [watch.update(k * 1.0, 0.0) for k in range(1, 18)].index(True) == 16  # 17 x 0.03 s > 0.5 s
 
 
 def test_cancel_stops_smoothly(system):

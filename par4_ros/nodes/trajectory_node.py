@@ -396,6 +396,34 @@ class GoalFailure(Exception):
 # ------------------------------------------------------------------------------------------------
 # Measured joint states
 
+class SilenceWatch:
+    """How long joint_states have been silent, counting only time in which this node itself ran.
+
+    A stall of this process (a loaded machine, a long garbage collection) leaves joint_states waiting
+    in DDS, not missing: judged on wall time it would abort a goal that is going well. So a tick of the
+    monitor that comes late counts as at most `stall_credit` periods of silence; the messages taken
+    after it reset the count. A bus that is really silent is still found within the timeout of the
+    node's own running time.
+    """
+
+    def __init__(self, timeout: float, period: float, stall_credit: float = 3.0):
+        self.timeout, self.max_step = timeout, stall_credit * period
+        self.last_wall: float | None = None
+        self.last_receive = -math.inf
+        self.silent_for = 0.0
+
+    def update(self, wall: float, latest_receive: float) -> bool:
+        """True when joint_states have been silent for longer than the timeout."""
+        step = 0.0 if self.last_wall is None else min(max(wall - self.last_wall, 0.0), self.max_step)
+        self.last_wall = wall
+        if latest_receive != self.last_receive:
+            self.last_receive = latest_receive
+            self.silent_for = min(max(wall - latest_receive, 0.0), self.max_step)
+        else:
+            self.silent_for += step
+        return self.silent_for > self.timeout
+
+
 class StateBuffer:
     """Latest joint state, plus every sample while a goal records."""
 
@@ -844,6 +872,7 @@ class TrajectoryNode(Node):
         code, message = Code.SUCCESS, ""
         stopping: Piece | None = None
         paused_logged = False
+        silence = SilenceWatch(timing["state_timeout"], period)
         while not self._closing:
             wall = self._now()
             now = wall - timeline.delay  # plan time
@@ -896,7 +925,7 @@ class TrajectoryNode(Node):
                     stopping = self._stop(timeline, settings, message)
                 if feedback is not None:
                     feedback(now, plan_t[-1], current)
-            if stopping is None and wall - self._states.latest_receive > timing["state_timeout"]:
+            if silence.update(wall, self._states.latest_receive) and stopping is None:
                 code, message = Code.TIMED_OUT, f"no joint_states for {timing['state_timeout']:.3g} s"
                 stopping = self._stop(timeline, settings, message)
             if stopping is None:
