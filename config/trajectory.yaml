@@ -41,7 +41,7 @@
       max_playback_delay: 0.5     # s: the bridge pauses its trajectory clock when it misses SYNC periods;
                                   # the node follows that delay (estimated from drive_states) up to this
       reference_rate: 100.0       # Hz of reference_pose while executing
-      state_timeout: 0.5          # s without joint_states while executing: abort with TIMED_OUT
+      state_timeout: 0.5          # s without joint_states while executing (of the node's own running time): abort with TIMED_OUT
     tolerances:
       path: 0.05                  # rad, max |commanded - measured| per joint while moving
       goal: 0.005                 # rad, max joint error at the end of a goal

@@ -197,6 +197,8 @@ def test_parameter_updates_are_validated(bridge_node):
     assert node.get_parameter("following_error_limit").value == 0.08
 
 
+# A quarter-period bound on stamps: a loaded 2-core VM sometimes delays the SYNC thread past it (~1 run in 20).
+@pytest.mark.flaky(reruns=2)
 def test_joint_states_are_stamped_with_the_sync_their_positions_answer(bridge_node):
     node, client, channel = bridge_node
     assert wait_until(lambda: client.latest_position() is not None, 5.0)
