@@ -103,15 +103,21 @@ def test_concurrent_clients_are_all_answered(served, executor):
     client_node.destroy_node()
 
 
-def test_a_failing_callback_is_logged_answered_empty_and_the_loop_goes_on(served, executor):
-    node, loop, _ = served
-    if not loop.direct:
-        pytest.skip("the executor fallback keeps rclpy's own behaviour for a raising callback")
-    response = _call(executor, node, "echo_z", 13.0)
-    assert list(response.codes) == []  # answered, so the client is not left waiting
-    assert loop.callback_errors == 1
-    assert [c.val for c in _call(executor, node, "echo_z", 5.0).codes] == [5]
-    assert loop.running()
+def test_a_failing_callback_is_logged_answered_empty_and_the_loop_goes_on(executor):
+    # (the executor fallback keeps rclpy's own behaviour for a raising callback)
+    from par4_ros.nodes.service_loop import ServiceLoop
+
+    node, _ = _serving_node(fail_on=13.0)
+    loop = ServiceLoop(node).start()
+    try:
+        response = _call(executor, node, "echo_z", 13.0)
+        assert list(response.codes) == []  # answered, so the client is not left waiting
+        assert loop.callback_errors == 1
+        assert [c.val for c in _call(executor, node, "echo_z", 5.0).codes] == [5]
+        assert loop.running()
+    finally:
+        loop.stop()
+        node.destroy_node()
 
 
 def test_stop_ends_the_loop_promptly(executor):

@@ -71,6 +71,7 @@ class KinematicsClient:
         self._wake.trigger()
         with self._lock:
             self.node.destroy_node()
+            self._wake.destroy()
 
     def __enter__(self) -> "KinematicsClient":
         return self

@@ -76,6 +76,9 @@ class ServiceLoop:
             self._executor.shutdown(timeout_sec=timeout)
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout)
+        if not self.running():
+            with contextlib.suppress(Exception):  # already gone with its context
+                self._wake.destroy()
 
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
