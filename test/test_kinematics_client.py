@@ -66,9 +66,23 @@ def test_batches_round_trip_through_ik_and_fk(served):
 
 
 def test_a_request_the_node_refuses_as_a_whole_raises_with_its_reason(served):
+    from rclpy.parameter import Parameter
+
+    node, client = served
+    assert node.set_parameters([Parameter("max_batch_poses", value=10)])[0].successful
+    with pytest.raises(ValueError, match="11 poses exceed max_batch_poses"):
+        client.solve_ik_batch(np.tile([0.0, 0.0, -0.9, 0.0], (11, 1)))
+    Q, codes = client.solve_ik_batch(np.tile([0.0, 0.0, -0.9, 0.0], (10, 1)))
+    assert Q.shape == (10, 4) and (codes == 1).all()
+
+
+def test_arrays_that_are_not_rows_of_four_are_refused_before_sending(served):
     _, client = served
-    with pytest.raises(ValueError, match="multiple of 4"):
-        client.solve_ik_batch(np.zeros(5))
+    for bad in (np.zeros(5), np.zeros((4, 3)), np.zeros((2, 2, 4))):  # (4, 3) would pass as 3 poses
+        with pytest.raises(ValueError, match=r"shape \(N, 4\)"):
+            client.solve_ik_batch(bad)
+        with pytest.raises(ValueError, match=r"shape \(N, 4\)"):
+            client.solve_fk_batch(bad)
 
 
 def test_no_server_times_out_in_about_the_timeout(ros):

@@ -132,13 +132,13 @@ class KinematicsClient:
     def solve_ik_batch(self, X, timeout: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(N, 4) x, y, z, yaw -> q (N, 4) (NaN where not solved) and the codes (N,).
         Raises ValueError with the node's message if it rejected the whole request."""
-        flat = np.ascontiguousarray(X, dtype=np.float64).reshape(-1)
+        flat = _rows_of_four(X, "X")
         response = self.call(SolveIKBatch.Request(poses=flat.tolist()), timeout)
         return self._batch_result(response.joint_positions, response.codes, response.status, flat.size)
 
     def solve_fk_batch(self, Q, timeout: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(N, 4) joint sets -> poses (N, 4) x, y, z, yaw (NaN where not solved) and the codes (N,)."""
-        flat = np.ascontiguousarray(Q, dtype=np.float64).reshape(-1)
+        flat = _rows_of_four(Q, "Q")
         response = self.call(SolveFKBatch.Request(joint_positions=flat.tolist()), timeout)
         return self._batch_result(response.poses, response.codes, response.status, flat.size)
 
@@ -148,6 +148,17 @@ class KinematicsClient:
         if codes.size * 4 != size:  # the node refused the request as a whole (length, batch size)
             raise ValueError(status.message or "request rejected")
         return np.asarray(values, dtype=float).reshape(-1, 4), codes
+
+
+def _rows_of_four(values, name: str) -> np.ndarray:
+    """(N, 4) or (4,) as a flat float64 array; any other shape is refused here (flattened, an (N, 3)
+    array could pass for poses of four)."""
+    array = np.asarray(values, dtype=np.float64)
+    if array.ndim == 1 and array.size == 4:
+        array = array[None]
+    if array.ndim != 2 or array.shape[1] != 4:
+        raise ValueError(f"{name}: expected shape (N, 4) or (4,), got {array.shape}")
+    return np.ascontiguousarray(array).reshape(-1)
 
 
 def _service_of(request):
