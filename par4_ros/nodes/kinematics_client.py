@@ -28,6 +28,7 @@ from rclpy.node import Node
 
 from par4_msgs.srv import AnalyzePose, SolveFK, SolveFKBatch, SolveIK, SolveIKBatch
 
+from ..kinematics import _as_batch as as_batch
 from .common import yaw_quaternion
 from .service_loop import _WAIT_SET, direct_loop_available
 
@@ -153,12 +154,8 @@ class KinematicsClient:
 def _rows_of_four(values, name: str) -> np.ndarray:
     """(N, 4) or (4,) as a flat float64 array; any other shape is refused here (flattened, an (N, 3)
     array could pass for poses of four)."""
-    array = np.asarray(values, dtype=np.float64)
-    if array.ndim == 1 and array.size == 4:
-        array = array[None]
-    if array.ndim != 2 or array.shape[1] != 4:
-        raise ValueError(f"{name}: expected shape (N, 4) or (4,), got {array.shape}")
-    return np.ascontiguousarray(array).reshape(-1)
+    rows, _ = as_batch(values, name)
+    return np.ascontiguousarray(rows).reshape(-1)
 
 
 def _service_of(request):
