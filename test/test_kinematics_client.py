@@ -14,17 +14,18 @@ _COUNTER = itertools.count()
 def served(executor):
     from par4_ros.nodes.kinematics_client import KinematicsClient
     from par4_ros.nodes.kinematics_node import KinematicsNode
-    from par4_ros.nodes.service_loop import ServiceLoop
+    from par4_ros.nodes.direct_loop import DirectLoop
 
     namespace = f"/kin_client_test_{next(_COUNTER)}"
     node = KinematicsNode(namespace=namespace)
-    executor.add_node(node)
-    loop = ServiceLoop(node.service_node).start()
+    loops = [DirectLoop(node.service_node).start(), DirectLoop(node).start()]
     client = KinematicsClient(namespace=namespace, timeout=5.0)
     assert client.wait_for_services(timeout=10.0)
     yield node, client
     client.close()
-    loop.stop()
+    for loop in loops:
+        loop.stop()
+    node.destroy_node()
 
 
 def test_single_poses_match_the_core_ik(served):

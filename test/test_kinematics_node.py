@@ -16,17 +16,18 @@ def setup(executor):
     from rclpy.node import Node
 
     from par4_ros.nodes.kinematics_node import KinematicsNode
-    from par4_ros.nodes.service_loop import ServiceLoop
+    from par4_ros.nodes.direct_loop import DirectLoop
 
     namespace = f"/kin_test_{next(_COUNTER)}"
     node = KinematicsNode(namespace=namespace)
     client_node = Node("kin_client", namespace=namespace)
-    executor.add_node(node)
-    loop = ServiceLoop(node.service_node).start()  # as the executable serves them
+    loops = [DirectLoop(node.service_node).start(), DirectLoop(node).start()]  # as the executable serves them
     executor.add_node(client_node)
     yield node, client_node
-    loop.stop()
-    assert not loop.running() and loop.callback_errors == 0
+    for loop in loops:
+        loop.stop()
+        assert not loop.running() and loop.callback_errors == 0
+    node.destroy_node()
 
 
 def call(client_node, srv_type, name, request, timeout=10.0):

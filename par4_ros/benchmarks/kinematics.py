@@ -207,13 +207,13 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
     note = (f"one pose per SolveIK call, the least disturbed of {rounds} rounds of {calls} calls (p50/p99 ms of each: "
             f"{all_rounds}), {machine}, client in the benchmark process, node in another "
             "(Fast DDS, localhost), client node without parameter services, spin_once loop; the node's services on "
-            "their own node, answered by a ServiceLoop")
+            "their own node, answered by a DirectLoop")
     return [
         Figure("ik_service_p50_ms", float(np.percentile(latencies_ms, 50)), "ms", note),
         Figure("ik_service_p99_ms", float(np.percentile(latencies_ms, 99)), "ms", note),
         Figure("ik_service_floor_p50_ms", floor_p50, "ms",
                "the same client against a SolveIK service that does nothing (a lean rclpy node, the same "
-               f"ServiceLoop, in another process), rounds alternating with the node's (p50 ms of each: {floor_rounds}): "
+               f"DirectLoop, in another process), rounds alternating with the node's (p50 ms of each: {floor_rounds}): "
                "what rclpy and Fast DDS cost here on their own"),
         Figure("ik_service_direct_client_p50_ms", float(np.percentile(direct_ms, 50)), "ms",
                "the same calls through par4_ros.nodes.kinematics_client.KinematicsClient (a wait set of its own, no "
@@ -230,19 +230,19 @@ def run() -> list[Figure]:
 
 def _echo_server() -> None:
     """A SolveIK server that answers with an empty response, served as the node serves its own (a
-    ServiceLoop): the floor of the service figures."""
+    DirectLoop): the floor of the service figures."""
     import threading
 
     import rclpy
 
     from par4_msgs.srv import SolveIK
 
-    from ..nodes.service_loop import ServiceLoop
+    from ..nodes.direct_loop import DirectLoop
 
     rclpy.init()
     node = rclpy.create_node("bench_echo", start_parameter_services=False)
     node.create_service(SolveIK, "solve_ik", lambda request, response: response)
-    loop = ServiceLoop(node).start()
+    loop = DirectLoop(node).start()
     stopped = threading.Event()
     node.context.on_shutdown(stopped.set)  # rclpy's SIGINT/SIGTERM handlers shut the context down
     try:

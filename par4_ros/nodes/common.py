@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import threading
 from typing import Any, Callable, Iterable, Mapping
 
 # The simulated robot's default: discovery stays on this host unless the user widened it.
@@ -26,7 +27,7 @@ from par4_msgs.msg import ErrorCode  # noqa: E402
 
 from ..codes import Code  # noqa: E402
 from ..config import flatten, unflatten  # noqa: E402
-from .service_loop import ServiceLoop  # noqa: E402
+from .direct_loop import DirectLoop  # noqa: E402
 
 
 def declare_config_parameters(node: Node, params: Mapping[str, Any],
@@ -107,10 +108,13 @@ def success(message: str = "") -> ErrorCode:
 
 
 def make_executor(kind: str = "multi", num_threads: int = 4):
-    """'multi' (callbacks in parallel) or 'single'.
+    """'multi' (callbacks in parallel), 'single', or 'direct' (None: run_node serves the node with a
+    DirectLoop instead of an executor).
 
     rclpy 7.1's experimental EventsExecutor was tried and hung in a service round trip, so it is not offered.
     """
+    if kind == "direct":
+        return None
     if kind == "single":
         return SingleThreadedExecutor()
     return MultiThreadedExecutor(num_threads=num_threads)
@@ -122,17 +126,23 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, ex
 
     rclpy.init installs handlers for both signals (SignalHandlerOptions.ALL): they shut the context
     down, which ends spin(), and the node's close() then releases its resources. Nodes listed in the
-    node's `service_nodes` carry services only: each is served by a ServiceLoop in a thread of its own.
+    node's `service_nodes` are each served by a DirectLoop in a thread of its own. executor="direct"
+    serves the node itself with a DirectLoop too (for nodes with services, subscriptions and QoS
+    event handlers only), and this thread just waits for the shutdown.
     """
     rclpy.init(args=sys.argv if args is None else args)
     node = None
     executor = make_executor(executor, num_threads)
-    loops: list[ServiceLoop] = []
+    loops: list[DirectLoop] = []
     try:
         node = node_factory()
-        executor.add_node(node)
-        loops = [ServiceLoop(extra).start() for extra in getattr(node, "service_nodes", ())]
-        _spin_until_shutdown(executor, reraise=True)
+        loops = [DirectLoop(extra).start() for extra in getattr(node, "service_nodes", ())]
+        if executor is None:
+            loops.append(DirectLoop(node).start())
+            _wait_for_shutdown(node.context)
+        else:
+            executor.add_node(node)
+            _spin_until_shutdown(executor, reraise=True)
     except KeyboardInterrupt:  # during the node's construction
         pass
     finally:
@@ -141,11 +151,23 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, ex
             close()  # nodes that own resources (bus, bag) release them before the context goes
         for loop in loops:
             loop.stop()
-        executor.shutdown(timeout_sec=1.0)
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def _wait_for_shutdown(context) -> None:
+    """Block until the context shuts down (rclpy's SIGINT/SIGTERM handlers do that)."""
+    stopped = threading.Event()
+    context.on_shutdown(stopped.set)
+    try:
+        while not stopped.wait(0.5) and context.ok():
+            pass
+    except KeyboardInterrupt:
+        pass
 
 
 def _spin_until_shutdown(executor, reraise: bool = False) -> None:

@@ -8,7 +8,7 @@
         Q, codes = kinematics.solve_ik_batch(poses)              # (N, 4) x, y, z, yaw -> (N, 4), (N,)
 
 The client owns a small node of its own (no parameter services) and waits on its service clients
-with a wait set of its own, as the node's ServiceLoop does on the other side: no executor rebuilds a
+with a wait set of its own, as the node's DirectLoop does on the other side: no executor rebuilds a
 wait set or runs a task per call. Do not add `client.node` to an executor: the executor would take the
 responses. Calls from several threads are served one at a time.
 """
@@ -30,7 +30,7 @@ from par4_msgs.srv import AnalyzePose, SolveFK, SolveFKBatch, SolveIK, SolveIKBa
 
 from ..kinematics import _as_batch as as_batch
 from .common import yaw_quaternion
-from .service_loop import _WAIT_SET, direct_loop_available
+from .direct_loop import _WAIT_SET, direct_loop_available
 
 _NAMES = itertools.count()
 

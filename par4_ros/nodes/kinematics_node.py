@@ -7,8 +7,9 @@ Parameters: geometry.* and limits.* of config/par4.yaml (plus joint_names, base_
 updates are validated by building a new model, and a rejected update keeps the last good one.
 
 The five services live on a companion node `<name>_services` (same namespace, no parameters of its own),
-served by a ServiceLoop in a thread of its own: a request waits on a set of services only, not behind the
-parameter services and joint_states of the main node, and skips the executor's per-request work.
+served by a DirectLoop in a thread of its own: a request waits on a set of services only, not behind the
+parameter services and joint_states of the main node. The main node is served by a second DirectLoop:
+neither pays an executor's per-message work (at 500 Hz joint_states that was a third of a core here).
 """
 from __future__ import annotations
 
@@ -111,7 +112,7 @@ class KinematicsNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.service_node = self._create_service_node()
-        self.service_nodes = (self.service_node,)  # run_node serves each with a ServiceLoop
+        self.service_nodes = (self.service_node,)  # run_node serves each with a DirectLoop of its own
         for srv_type, name, callback in ((SolveIK, "solve_ik", self._solve_ik),
                                          (SolveFK, "solve_fk", self._solve_fk),
                                          (SolveIKBatch, "solve_ik_batch", self._solve_ik_batch),
@@ -458,8 +459,8 @@ class KinematicsNode(Node):
 
 
 def main(args=None) -> int:
-    # Single-threaded: lower service latency than the multi-threaded executor; callbacks are short.
-    return run_node(KinematicsNode, args, executor="single")
+    # Both nodes served by DirectLoops: services, joint_states and parameter services only, no timers.
+    return run_node(KinematicsNode, args, executor="direct")
 
 
 if __name__ == "__main__":

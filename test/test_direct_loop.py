@@ -1,4 +1,4 @@
-"""ServiceLoop: services answered from a wait set of their own, with real rclpy clients in-process."""
+"""DirectLoop: a node served from one wait set of its own, with real rclpy clients and publishers in-process."""
 import itertools
 import threading
 import time
@@ -48,10 +48,10 @@ def _serving_node(context=None, fail_on=None):
 
 @pytest.fixture(params=[True, False], ids=["direct", "executor-fallback"])
 def served(request, executor):
-    from par4_ros.nodes.service_loop import ServiceLoop
+    from par4_ros.nodes.direct_loop import DirectLoop
 
     node, calls = _serving_node(fail_on=13.0)
-    loop = ServiceLoop(node, direct=request.param).start()
+    loop = DirectLoop(node, direct=request.param).start()
     yield node, loop, calls
     loop.stop()
     node.destroy_node()
@@ -80,7 +80,7 @@ def test_every_service_of_the_node_is_answered_by_the_loop_thread(served, execut
     assert [c.val for c in _call(executor, node, "count", 0.0).codes] == [2]
     assert loop.running()
     if loop.direct:
-        assert loop.requests_served == 3
+        assert loop.handled == 3
         assert set(calls) == {loop._thread.ident}  # answered in the loop's own thread
 
 
@@ -105,10 +105,10 @@ def test_concurrent_clients_are_all_answered(served, executor):
 
 def test_a_failing_callback_is_logged_answered_empty_and_the_loop_goes_on(executor):
     # (the executor fallback keeps rclpy's own behaviour for a raising callback)
-    from par4_ros.nodes.service_loop import ServiceLoop
+    from par4_ros.nodes.direct_loop import DirectLoop
 
     node, _ = _serving_node(fail_on=13.0)
-    loop = ServiceLoop(node).start()
+    loop = DirectLoop(node).start()
     try:
         response = _call(executor, node, "echo_z", 13.0)
         assert list(response.codes) == []  # answered, so the client is not left waiting
@@ -121,10 +121,10 @@ def test_a_failing_callback_is_logged_answered_empty_and_the_loop_goes_on(execut
 
 
 def test_stop_ends_the_loop_promptly(executor):
-    from par4_ros.nodes.service_loop import ServiceLoop
+    from par4_ros.nodes.direct_loop import DirectLoop
 
     node, _ = _serving_node()
-    loop = ServiceLoop(node).start()
+    loop = DirectLoop(node).start()
     assert [c.val for c in _call(executor, node, "echo_z", 3.0).codes] == [3]
     start = time.monotonic()
     loop.stop()
@@ -136,12 +136,12 @@ def test_stop_ends_the_loop_promptly(executor):
 def test_shutting_the_context_down_ends_the_loop():
     import rclpy
 
-    from par4_ros.nodes.service_loop import ServiceLoop
+    from par4_ros.nodes.direct_loop import DirectLoop
 
     context = rclpy.Context()
     rclpy.init(context=context)
     node, _ = _serving_node(context=context)
-    loop = ServiceLoop(node).start()
+    loop = DirectLoop(node).start()
     assert loop.running()
     rclpy.shutdown(context=context)
     loop._thread.join(2.0)
@@ -149,14 +149,83 @@ def test_shutting_the_context_down_ends_the_loop():
     node.destroy_node()
 
 
-def test_a_node_with_anything_but_services_is_refused(ros):
+def test_a_node_with_timers_clients_or_guard_conditions_is_refused(ros):
     from rclpy.node import Node
+
+    from par4_msgs.srv import SolveIK
+    from par4_ros.nodes.direct_loop import DirectLoop
+
+    for make, kind in ((lambda n: n.create_timer(1.0, lambda: None), "timers"),
+                       (lambda n: n.create_client(SolveIK, "x"), "clients"),
+                       (lambda n: n.create_guard_condition(lambda: None), "guard conditions")):
+        node = Node(f"mixed_{next(_COUNTER)}")
+        make(node)
+        with pytest.raises(ValueError, match=kind):
+            DirectLoop(node).start()
+        node.destroy_node()
+
+
+def test_subscriptions_and_their_qos_events_are_served(ros):
+    from rclpy.event_handler import SubscriptionEventCallbacks
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    from par4_ros.nodes.service_loop import ServiceLoop
+    from par4_ros.nodes.direct_loop import DirectLoop
 
-    node = Node(f"mixed_{next(_COUNTER)}")
-    node.create_subscription(JointState, "joint_states", lambda msg: None, 10)
-    with pytest.raises(ValueError, match="subscriptions"):
-        ServiceLoop(node).start()
-    node.destroy_node()
+    node = Node(f"subscriber_{next(_COUNTER)}")
+    topic = f"/direct_loop_topic_{next(_COUNTER)}"
+    received, incompatible, threads = [], [], set()
+
+    def on_message(msg):
+        threads.add(threading.get_ident())
+        received.append(msg.position[0])
+
+    node.create_subscription(JointState, topic, on_message, QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE),
+                             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=incompatible.append))
+    loop = DirectLoop(node).start()
+    publisher_node = Node(f"publisher_{next(_COUNTER)}")
+    try:
+        reliable = publisher_node.create_publisher(JointState, topic, QoSProfile(depth=50))
+        deadline = time.monotonic() + 5.0
+        while reliable.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for k in range(20):
+            reliable.publish(JointState(position=[float(k)]))
+        deadline = time.monotonic() + 5.0
+        while len(received) < 20 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert received == [float(k) for k in range(20)]  # every message, in order
+        assert threads == {loop._thread.ident}
+        # a best-effort publisher cannot serve a reliable subscription: the event reaches its callback
+        from rclpy.qos import qos_profile_sensor_data
+        publisher_node.create_publisher(JointState, topic, qos_profile_sensor_data)
+        deadline = time.monotonic() + 5.0
+        while not incompatible and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert incompatible and incompatible[0].total_count >= 1
+        assert loop.callback_errors == 0
+    finally:
+        loop.stop()
+        publisher_node.destroy_node()
+        node.destroy_node()
+
+
+def test_entities_created_after_start_are_served_too(executor):
+    from par4_ros.nodes.direct_loop import DirectLoop
+    from par4_msgs.msg import ErrorCode
+    from par4_msgs.srv import SolveIK
+
+    node, _ = _serving_node()
+    loop = DirectLoop(node).start()
+    try:
+        def late(request, response):
+            response.codes = [ErrorCode(val=42)]
+            return response
+
+        node.create_service(SolveIK, "~/late", late)
+        assert [c.val for c in _call(executor, node, "late", 0.0).codes] == [42]
+        assert [c.val for c in _call(executor, node, "echo_z", 4.0).codes] == [4]  # the others still
+    finally:
+        loop.stop()
+        node.destroy_node()
