@@ -229,3 +229,28 @@ def test_entities_created_after_start_are_served_too(executor):
     finally:
         loop.stop()
         node.destroy_node()
+
+
+def test_use_sim_time_set_while_serving_gets_its_clock_served(ros):
+    from builtin_interfaces.msg import Time
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+
+    from par4_ros.nodes.direct_loop import DirectLoop
+
+    node = Node(f"sim_time_{next(_COUNTER)}")
+    loop = DirectLoop(node).start()
+    publisher_node = Node(f"clock_{next(_COUNTER)}")
+    try:
+        node.set_parameters([Parameter("use_sim_time", value=True)])  # rclpy subscribes /clock now
+        clock = publisher_node.create_publisher(Clock, "/clock", 10)
+        deadline = time.monotonic() + 5.0
+        while node.get_clock().now().nanoseconds != 1234 * 10**9 and time.monotonic() < deadline:
+            clock.publish(Clock(clock=Time(sec=1234)))
+            time.sleep(0.05)
+        assert node.get_clock().now().nanoseconds == 1234 * 10**9
+    finally:
+        loop.stop()
+        publisher_node.destroy_node()
+        node.destroy_node()
