@@ -186,6 +186,23 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
         all_rounds = ", ".join(f"{np.percentile(r, 50):.3f}/{np.percentile(r, 99):.3f}" for r in rounds_ms)
         floor_p50 = min(float(np.percentile(r, 50)) for r in floor_rounds_ms)
         floor_rounds = ", ".join(f"{np.percentile(r, 50):.3f}" for r in floor_rounds_ms)
+        # While the robot moves: joint_states at 500 Hz into the node (FK and tcp_pose for each).
+        streamer = ManagedProcess("joint_states", [sys.executable, "-m", "par4_ros.benchmarks.kinematics",
+                                                   "--joint-states", str(JOINT_STATES_HZ)] + ros_args(namespace),
+                                  log_path=pathlib.Path(log + ".joint_states"))
+        streamer.start(env=env)
+        try:
+            tcp_poses = []  # proof the node is busy with the stream; this client then stops listening
+            tcp_subscription = node.create_subscription(PoseStamped, "tcp_pose", tcp_poses.append, 10)
+            deadline = time.monotonic() + 10.0
+            while len(tcp_poses) < 50 and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            if len(tcp_poses) < 50:
+                raise RuntimeError(f"no tcp_pose from the joint_states stream: {streamer.tail()}")
+            node.destroy_subscription(tcp_subscription)
+            loaded_ms = round_ms(single, check=True)
+        finally:
+            streamer.stop()
         flat = array.array("d", _workspace_poses(1000, seed=4).ravel().tobytes())
         batch_request = SolveIKBatch.Request(poses=flat)
         for _ in range(5):
@@ -202,8 +219,8 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
         rclpy.try_shutdown(context=context)
         node_process.stop()
         floor_process.stop()
-    os.unlink(log)
-    os.unlink(log + ".floor")  # kept only when something failed, for the traceback's hint
+    for suffix in ("", ".floor", ".joint_states"):  # kept only when something failed, for the traceback's hint
+        os.unlink(log + suffix)
     note = (f"one pose per SolveIK call, the least disturbed of {rounds} rounds of {calls} calls (p50/p99 ms of each: "
             f"{all_rounds}), {machine}, client in the benchmark process, node in another "
             "(Fast DDS, localhost), client node without parameter services, spin_once loop; the node's services on "
@@ -219,6 +236,10 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
                "the same calls through par4_ros.nodes.kinematics_client.KinematicsClient (a wait set of its own, no "
                f"executor), rounds alternating with the others (p50/p99 ms of each: {direct_rounds})"),
         Figure("ik_service_direct_client_p99_ms", float(np.percentile(direct_ms, 99)), "ms", "same rounds"),
+        Figure("ik_service_under_joint_states_p50_ms", float(np.percentile(loaded_ms, 50)), "ms",
+               f"one round of {calls} calls as above while a process streams joint_states at {JOINT_STATES_HZ} Hz "
+               "into the node (FK and tcp_pose for each): the latency while the robot moves"),
+        Figure("ik_service_under_joint_states_p99_ms", float(np.percentile(loaded_ms, 99)), "ms", "same round"),
         Figure("ik_service_batch1000_ms", float(statistics.median(batch_ms)), "ms",
                "SolveIKBatch with 1000 poses, median of 100 calls, same set-up"),
     ]
@@ -226,6 +247,37 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
 
 def run() -> list[Figure]:
     return core_figures() + service_figures()
+
+
+JOINT_STATES_HZ = 500
+
+
+def _joint_states_stream(rate: float) -> None:
+    """Publish joint_states (a resting robot, varying slightly) at `rate` Hz until stopped."""
+    import rclpy
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import JointState
+
+    from ..kinematics import Par4Kinematics
+
+    rclpy.init()
+    node = rclpy.create_node("bench_joint_states", start_parameter_services=False)
+    publisher = node.create_publisher(JointState, "joint_states", qos_profile_sensor_data)
+    q = Par4Kinematics().inverse(np.array([0.05, -0.03, -0.9, 0.2])).q
+    message = JointState(name=[f"joint_{k}" for k in range(4)])
+    period, next_time, k = 1.0 / rate, time.monotonic(), 0
+    try:
+        while rclpy.ok():
+            k += 1
+            message.header.stamp = node.get_clock().now().to_msg()
+            message.position = (q + 1e-4 * math.sin(k * 1e-2)).tolist()
+            publisher.publish(message)
+            next_time += period
+            time.sleep(max(0.0, next_time - time.monotonic()))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        rclpy.try_shutdown()
 
 
 def _echo_server() -> None:
@@ -257,6 +309,8 @@ def _echo_server() -> None:
 
 if __name__ == "__main__" and "--echo-server" in sys.argv:
     _echo_server()
+elif __name__ == "__main__" and "--joint-states" in sys.argv:
+    _joint_states_stream(float(sys.argv[sys.argv.index("--joint-states") + 1]))
 elif __name__ == "__main__":  # the service part alone: python -m par4_ros.benchmarks.kinematics
     for figure in service_figures():
         print(f"{figure.name}: {figure.value:.6g} {figure.unit}")
