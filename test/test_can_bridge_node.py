@@ -251,9 +251,10 @@ def test_joint_states_are_stamped_with_the_sync_their_positions_answer(bridge_no
 # Its start bound (delay < 50 ms when the stream begins) fails when this VM stalls the bridge that long then.
 @pytest.mark.flaky(reruns=2)
 def test_playback_time_gives_each_joint_state_its_plan_clock_time(bridge_node):
-    """Each joint_states has a playback_time with its stamp and time_ref = stamp - the stream's delay at
-    that SYNC: from 0 when the trajectory starts, growing by each pause of the trajectory clock (as for
-    missed periods), never shrinking while it plays."""
+    """Each joint_states has a playback_time with its stamp and time_ref = the plan time its positions
+    answer: the plan clock moves one period per SYNC whatever the wall clock does (a late SYNC is as late
+    against the plan), and stamp - time_ref grows by each pause of the trajectory clock (as for missed
+    periods)."""
     node, client, _ = bridge_node
     assert wait_until(lambda: client.latest_position() is not None, 5.0)
     ok, message = node.master.enable()
@@ -279,5 +280,13 @@ def test_playback_time_gives_each_joint_state_its_plan_clock_time(bridge_node):
     during = [delays[ns(m.header.stamp)] for m in states
               if ns(m.header.stamp) in delays and ns(m.header.stamp) > (submitted + 0.01) * 1e9]
     assert len(during) > 50
-    assert all(later >= earlier - 1e-9 for earlier, later in zip(during, during[1:])), np.round(during, 4)
+    period = master.config.sync_period
     assert during[0] < 0.05 and during[-1] >= before + 0.05 - 1e-9
+    plan_ns = [ns(r.time_ref) for r in references if ns(r.header.stamp) > (submitted + 0.01) * 1e9]
+    steps = np.diff(plan_ns) * 1e-9 / period  # whole numbers of periods (a skipped set: two, ...)
+    off = np.abs(steps - np.round(steps)) * period
+    assert np.max(off) < 2e-4, (period, np.round(np.sort(off)[-5:] * 1e3, 3))
+    # forward at every step but one: the injected shift holds the plan clock back 0.05 s at once (a real
+    # stall moves the SYNC schedule on by as much, so it never shows as a step back)
+    back = np.flatnonzero(np.round(steps) < 1)
+    assert len(back) == 1 and -0.05 - 1e-6 <= steps[back[0]] * period < 0, np.round(steps, 3)

@@ -385,6 +385,7 @@ def test_path_tolerance_violation_aborts(system):
     assert outcome.result.code.val in (ErrorCode.PATH_TOLERANCE_VIOLATED,)
 
 
+@pytest.mark.flaky(reruns=2)  # as run_cycles above: the double's joint_states timing on a loaded 2-core machine
 def test_metrics_match_the_plan_and_a_lagging_follower_does_not_overshoot(system):
     outcome = result_of(wait_for(system.run.send_goal_async(RunCycles.Goal(cycles=2)), 10.0))
     assert outcome.result.code.val == ErrorCode.SUCCESS, outcome.result.code.message

@@ -218,7 +218,7 @@ class Measurement:
     position: np.ndarray
     velocity: np.ndarray
     torque: np.ndarray
-    playback_delay: float = 0.0  # s: the trajectory stream's delay at that SYNC (plan time = time - it)
+    playback_delay: float = 0.0  # s: its SYNC time minus the plan time it answers (stream delay + lateness)
 
 
 @dataclass
@@ -879,14 +879,14 @@ class DriveMaster:
                 self.stats.playback_delay += skipped * period
             self.stats.lateness.append(late)
             try:
-                self._tick_once(start + (k + 2) * period)
+                self._tick_once(start + (k + 2) * period, scheduled=start + k * period)
             except Exception as error:  # never let the loop die: stop the drives instead
                 self.fault(f"internal error in the SYNC loop: {error!r}")
             k += 1
 
-    def _tick_once(self, evaluation_time: float) -> None:
+    def _tick_once(self, evaluation_time: float, scheduled: float | None = None) -> None:
         """One SYNC period: SYNC, safety, setpoints, RPDOs. evaluation_time: when the drives reach the
-        targets sent now."""
+        targets sent now; scheduled: when this SYNC was due."""
         with self.lock:
             self._tick += 1  # before the SYNC goes out: TPDOs answering it carry this tick
             self.stats.ticks += 1
@@ -894,8 +894,13 @@ class DriveMaster:
             for cause in self._present_causes(self.clock()):
                 self._latch(cause)
             # As late as possible before the send: this is the drives' measurement instant too.
-            self._sync_stamps.append((self.clock(), self._tick))
-            self._sync_delays.append((self._tick, self.player.stream_delay))
+            stamp = self.clock()
+            self._sync_stamps.append((stamp, self._tick))
+            # What the drives measure at this SYNC answers targets timed on the schedule, so a SYNC
+            # that goes out late (by less than a period: more is a missed period, and shifts the
+            # stream) is that much further from its plan time too.
+            late = max(0.0, stamp - scheduled) if scheduled is not None else 0.0
+            self._sync_delays.append((self._tick, self.player.stream_delay + late))
         try:
             self._send(SYNC_COB_ID, b"")
         except can.CanError as error:
