@@ -146,15 +146,18 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
             call(single, request)
             call(floor, request)
 
-        def round_ms(client, check: bool) -> np.ndarray:
+        def round_ms(call_one, codes: int = 1) -> np.ndarray:
             latencies = []
             for request in requests:
                 start = time.perf_counter()
-                response = call(client, request)
+                response = call_one(request)
                 latencies.append(time.perf_counter() - start)
-                if check and len(response.codes) != 1:
-                    raise RuntimeError("solve_ik answered without a code")
+                if len(response.codes) != codes:
+                    raise RuntimeError(f"solve_ik answered {len(response.codes)} codes, not {codes}")
             return np.array(latencies) * 1e3
+
+        def plain(client):
+            return lambda request: call(client, request)
 
         # par4_ros's own client (no executor: a wait set of its own) against the same node.
         direct = KinematicsClient(namespace=namespace, context=context, timeout=5.0)
@@ -163,20 +166,12 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
         for request in requests[:100]:
             direct.call(request)
 
-        def direct_round_ms() -> np.ndarray:
-            latencies = []
-            for request in requests:
-                start = time.perf_counter()
-                direct.call(request)
-                latencies.append(time.perf_counter() - start)
-            return np.array(latencies) * 1e3
-
         # The rounds alternate, so every kind sees the same minutes of this shared VM.
         rounds_ms, floor_rounds_ms, direct_rounds_ms = [], [], []
         for _ in range(rounds):
-            rounds_ms.append(round_ms(single, check=True))
-            floor_rounds_ms.append(round_ms(floor, check=False))
-            direct_rounds_ms.append(direct_round_ms())
+            rounds_ms.append(round_ms(plain(single)))
+            floor_rounds_ms.append(round_ms(plain(floor), codes=0))  # its empty answer
+            direct_rounds_ms.append(round_ms(direct.call))
         direct.close()
         direct_ms = min(direct_rounds_ms, key=lambda r: float(np.percentile(r, 50)))
         direct_rounds = ", ".join(f"{np.percentile(r, 50):.3f}/{np.percentile(r, 99):.3f}" for r in direct_rounds_ms)
@@ -200,7 +195,7 @@ def service_figures(calls: int = 2000, rounds: int = 3) -> list[Figure]:
             if len(tcp_poses) < 50:
                 raise RuntimeError(f"no tcp_pose from the joint_states stream: {streamer.tail()}")
             node.destroy_subscription(tcp_subscription)
-            loaded_ms = round_ms(single, check=True)
+            loaded_ms = round_ms(plain(single))
         finally:
             streamer.stop()
         flat = array.array("d", _workspace_poses(1000, seed=4).ravel().tobytes())
@@ -282,29 +277,19 @@ def _joint_states_stream(rate: float) -> None:
 
 def _echo_server() -> None:
     """A SolveIK server that answers with an empty response, served as the node serves its own (a
-    DirectLoop): the floor of the service figures."""
-    import threading
-
+    DirectLoop, run_node's shutdown): the floor of the service figures."""
     import rclpy
 
     from par4_msgs.srv import SolveIK
 
-    from ..nodes.direct_loop import DirectLoop
+    from ..nodes.common import run_node
 
-    rclpy.init()
-    node = rclpy.create_node("bench_echo", start_parameter_services=False)
-    node.create_service(SolveIK, "solve_ik", lambda request, response: response)
-    loop = DirectLoop(node).start()
-    stopped = threading.Event()
-    node.context.on_shutdown(stopped.set)  # rclpy's SIGINT/SIGTERM handlers shut the context down
-    try:
-        while not stopped.wait(0.5):
-            pass
-    except KeyboardInterrupt:
-        pass
-    finally:
-        loop.stop()
-        rclpy.try_shutdown()
+    def echo_node():
+        node = rclpy.create_node("bench_echo", start_parameter_services=False)
+        node.create_service(SolveIK, "solve_ik", lambda request, response: response)
+        return node
+
+    run_node(echo_node, executor="direct")
 
 
 if __name__ == "__main__" and "--echo-server" in sys.argv:
