@@ -94,7 +94,7 @@ class DirectLoop:
             self._executor.spin()
 
     # ------------------------------------------------------------------------------ the loop
-    def _entities(self):
+    def _entities(self) -> tuple[list, list, list]:
         return list(self.node.services), list(self.node.subscriptions), list(self.node.waitables)
 
     def _serve(self) -> None:
@@ -112,10 +112,11 @@ class DirectLoop:
                 for waitable in entities[2]:
                     handles.enter_context(waitable)
                 handles.enter_context(self._wake.handle)
-                self._serve_set(*entities)
+                self._serve_set(entities)
 
-    def _serve_set(self, services, subscriptions, waitables) -> None:
+    def _serve_set(self, entities) -> None:
         """Wait and handle until stopped or until the node's entities change (then the set is rebuilt)."""
+        services, subscriptions, waitables = entities
         context = self.node.context
         counts = [0, 1, 0, 0, len(services), 0]  # subscriptions, guards, timers, clients, services, events
         counts[0] += len(subscriptions)
@@ -127,7 +128,6 @@ class DirectLoop:
         wait_set = _WAIT_SET(*counts, context.handle)
         service_of = {service.handle.pointer: service for service in services}
         subscription_of = {subscription.handle.pointer: subscription for subscription in subscriptions}
-        sizes = [len(e) for e in (services, subscriptions, waitables)]
         while not self._stop.is_set() and context.ok():
             wait_set.clear_entities()
             for service in services:
@@ -150,11 +150,8 @@ class DirectLoop:
             for waitable in waitables:
                 if waitable.is_ready(wait_set):
                     self._run_waitable(waitable)
-            if self._changed(sizes):
+            if self._entities() != entities:  # the same objects, not just as many (one replaced by another)
                 return
-
-    def _changed(self, sizes) -> bool:
-        return [len(list(e)) for e in (self.node.services, self.node.subscriptions, self.node.waitables)] != sizes
 
     def _answer_all(self, service) -> None:
         request_type, response_type = service.srv_type.Request, service.srv_type.Response

@@ -50,7 +50,8 @@ class KinematicsClient:
         self.base_frame = base_frame
         self.node = Node(f"par4_kinematics_client_{os.getpid()}_{next(_NAMES)}", namespace=namespace or "/",
                          context=context, start_parameter_services=False)
-        self._clients = {srv_type: self.node.create_client(srv_type, name) for srv_type, name in (
+        # by request type: call() finds the service of a request in one lookup
+        self._clients = {srv_type.Request: self.node.create_client(srv_type, name) for srv_type, name in (
             (SolveIK, "solve_ik"), (SolveFK, "solve_fk"), (SolveIKBatch, "solve_ik_batch"),
             (SolveFKBatch, "solve_fk_batch"), (AnalyzePose, "analyze_pose"))}
         self._wake = GuardCondition(None, None, context=self.node.context)
@@ -83,7 +84,7 @@ class KinematicsClient:
     # ------------------------------------------------------------------------------ calls
     def call(self, request, timeout: float | None = None):
         """Send one request of any of the five services and wait for its response."""
-        client = self._clients.get(_service_of(request))
+        client = self._clients.get(type(request))
         if client is None:
             raise TypeError(f"not a request of the kinematics services: {type(request).__name__}")
         timeout = self.timeout if timeout is None else timeout
@@ -156,10 +157,3 @@ def _rows_of_four(values, name: str) -> np.ndarray:
     array could pass for poses of four)."""
     rows, _ = as_batch(values, name)
     return np.ascontiguousarray(rows).reshape(-1)
-
-
-def _service_of(request):
-    for srv_type in (SolveIK, SolveFK, SolveIKBatch, SolveFKBatch, AnalyzePose):
-        if isinstance(request, srv_type.Request):
-            return srv_type
-    return None
