@@ -254,3 +254,34 @@ def test_use_sim_time_set_while_serving_gets_its_clock_served(ros):
         loop.stop()
         publisher_node.destroy_node()
         node.destroy_node()
+
+
+_RUN_NODE_SCRIPT = """
+import sys
+import rclpy
+from rclpy.guard_condition import GuardCondition
+from rclpy.node import Node
+from par4_ros.nodes.common import run_node
+
+def signalled_while_starting():
+    node = Node("starting")
+    rclpy.shutdown()  # what rclpy's SIGINT/SIGTERM handler does
+    GuardCondition(None, None)  # rclpy refuses entities on a context that is down: RCLError
+    return node
+
+def broken():
+    raise ValueError("a real failure")
+
+sys.exit(run_node(signalled_while_starting if sys.argv[1] == "signal" else broken, ["x"], executor="direct"))
+"""
+
+
+@pytest.mark.parametrize("case, code", [("signal", 0), ("broken", 1)])
+def test_run_node_treats_a_shutdown_while_starting_as_a_stop_and_a_failure_as_one(case, code):
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", _RUN_NODE_SCRIPT, case], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == code, result.stderr
+    assert ("Traceback" in result.stderr) == (code != 0), result.stderr

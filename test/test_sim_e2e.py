@@ -36,7 +36,14 @@ def finish(process, timeout=150.0):
     try:
         output, _ = process.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        os.killpg(process.pid, 9)
+        # Its nodes run in sessions of their own: killed with it, or they outlive the test and load
+        # the machine for every test after it.
+        nodes = subprocess.run(["pgrep", "-P", str(process.pid)], capture_output=True, text=True).stdout.split()
+        for group in [process.pid] + [int(pid) for pid in nodes]:
+            try:
+                os.killpg(group, 9)
+            except ProcessLookupError:
+                pass
         output, _ = process.communicate()
         pytest.fail(f"par4_sim did not finish in {timeout} s:\n{output}")
     return process.returncode, output

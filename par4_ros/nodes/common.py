@@ -136,7 +136,8 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, ex
     loops: list[DirectLoop] = []
     try:
         node = node_factory()
-        loops = [DirectLoop(extra).start() for extra in getattr(node, "service_nodes", ())]
+        for extra in getattr(node, "service_nodes", ()):
+            loops.append(DirectLoop(extra).start())  # one by one: each started one is stopped below
         if executor is None:
             loops.append(DirectLoop(node).start())
             _wait_for_shutdown(node.context)
@@ -145,6 +146,11 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, ex
             _spin_until_shutdown(executor, reraise=True)
     except KeyboardInterrupt:  # during the node's construction
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT/SIGTERM shut the context down while the node was starting (rclpy then refuses new
+        # entities): a stop, not a crash
     finally:
         close = getattr(node, "close", None)
         if callable(close):
