@@ -112,12 +112,34 @@ def operate(args, deadline: float, log) -> dict:
     return counts
 
 
+def memory_figures(directory: pathlib.Path, warmup: float) -> dict:
+    """Growth per hour, after the warm-up, of what each node's memory probe saw: Python's blocks (our
+    objects), glibc's bytes in use (C code's allocations) and glibc's free bytes (kept by the allocator)."""
+    figures = {}
+    for path in sorted(directory.glob("*.jsonl")):
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        if len(rows) < 2:
+            continue
+        t0 = rows[0]["time"]
+        late = [r for r in rows if r["time"] - t0 >= warmup] or rows
+        t = [r["time"] - t0 for r in late]
+        name = path.stem
+        figures[f"soak_{name}_python_blocks_growth_per_h"] = (slope_per_hour(t, [r["python_blocks"] for r in late]), "")
+        for field in ("malloc_in_use_mb", "malloc_free_mb"):
+            if late[0][field] is not None:
+                figures[f"soak_{name}_{field[:-3]}_growth_mb_per_h"] = (
+                    slope_per_hour(t, [r[field] for r in late]), "MB/h")
+    return figures
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="soak", description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=30.0)
     parser.add_argument("--period", type=float, default=10.0, help="s between samples")
     parser.add_argument("--warmup", type=float, default=120.0, help="s left out of the growth fit")
     parser.add_argument("--batch", type=int, default=300, help="cycles per run_cycles goal")
+    parser.add_argument("--memory-period", type=float, default=60.0,
+                        help="s between the nodes' own memory samples (memory_probe)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     import threading
@@ -128,6 +150,10 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(f"soak: {args.minutes:g} min of run_cycles goals ({args.batch} Adept cycles each) on one stack, "
           f"RSS/CPU sampled every {args.period:g} s; logs in {out}", flush=True)
+    # Each node writes where its memory goes (Python objects, glibc in use, glibc free) every minute:
+    # par4_ros/memory_probe.py, turned on through the environment the nodes inherit.
+    os.environ["PAR4_MEMORY_PROBE"] = str(out / "memory")
+    os.environ["PAR4_MEMORY_PROBE_PERIOD"] = str(args.memory_period)
     processes = start_stack(out, "")
     pids = {p.name: p.process.pid for p in processes}
     samples: dict[str, list[tuple[float, float, float]]] = {name: [] for name in pids}  # every node par4_sim starts
@@ -177,6 +203,7 @@ def main(argv=None) -> int:
                                                        "MB/h")
         span = rows[-1][0] - rows[0][0]
         figures[f"soak_{name}_cpu_percent"] = (100.0 * (rows[-1][2] - rows[0][2]) / span if span > 0 else 0.0, "%")
+    figures.update(memory_figures(out / "memory", args.warmup))
     for name, (value, unit) in figures.items():
         print(f"{name}: {value:.4g} {unit}".rstrip())
     print(f"soak: goal codes {counts.get('codes')}, exits {exits}{'; error ' + error if error else ''}")

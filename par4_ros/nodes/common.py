@@ -37,6 +37,7 @@ from ..dynamics import PARAMETER_DESCRIPTIONS as DYNAMICS_DESCRIPTIONS  # noqa: 
 from ..dynamics import PARAMETER_RANGES as DYNAMICS_RANGES  # noqa: E402
 from ..poses import DEFAULT_RULES, PoseRules, yaw_quaternion  # noqa: E402,F401 (yaw_quaternion: re-exported)
 from .direct_loop import DirectLoop  # noqa: E402
+from ..memory_probe import probe_from_environment  # noqa: E402
 
 
 # The robot model: geometry, joint limits, dynamics, joint and frame names. Every node that declares them
@@ -320,13 +321,14 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, ex
     if own_signals:
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    node = None
+    node = probe = None
     executor = make_executor(executor, num_threads)
     loops: list[DirectLoop] = []
     spinner = None
     status = 0
     try:
         node = node_factory()
+        probe = probe_from_environment(node.get_name())  # soaks only (tools/soak.py): see memory_probe
         for extra in getattr(node, "service_nodes", ()):
             loops.append(DirectLoop(extra).start())  # one by one: each started one is stopped below
         if executor is None:
@@ -349,6 +351,8 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None, ex
             raise
         # else: a signal arrived while the node was starting: a stop, not a crash
     finally:
+        if probe is not None:
+            probe.stop()
         close = getattr(node, "close", None)
         if callable(close):
             close()  # nodes that own resources (bus, bag, goals) stop and release them first
