@@ -29,7 +29,7 @@ import sys
 import threading
 import time
 
-__all__ = ["MemorySample", "MemoryProbe", "sample_memory", "probe_from_environment"]
+__all__ = ["MemorySample", "MemoryProbe", "sample_memory", "probe_from_environment", "release_free_memory"]
 
 
 class _MallInfo2(ctypes.Structure):
@@ -82,6 +82,18 @@ def _rss_mb() -> float:
         return float("nan")
 
 
+def release_free_memory() -> bool:
+    """Give the memory glibc holds free back to the kernel (malloc_trim(0)); False where there is no
+    glibc. Worth it after work whose arrays were large (a goal's plan: several MB of samples): glibc
+    raises its mmap threshold to the largest block freed so far, so later large arrays come from its
+    heap and stay resident when freed, and the RSS of a long-running node drifts up with the goals'
+    working sets (issue 16's soak). ctypes releases the GIL during the call (a few ms)."""
+    if _LIBC is None:
+        return False
+    _LIBC.malloc_trim(0)
+    return True
+
+
 def sample_memory(trim: bool = False) -> MemorySample:
     """One sample of this process. trim=True also gives glibc's free memory back (malloc_trim(0))
     and records the RSS after it."""
@@ -95,10 +107,7 @@ def sample_memory(trim: bool = False) -> MemorySample:
         info = _LIBC.mallinfo2()
         in_use, free, system = ((info.uordblks + info.hblkhd) * mb, info.fordblks * mb,
                                 (info.arena + info.hblkhd) * mb)
-    after = None
-    if trim and _LIBC is not None:
-        _LIBC.malloc_trim(0)
-        after = _rss_mb()
+    after = _rss_mb() if trim and release_free_memory() else None
     return MemorySample(time=time.monotonic(), rss_mb=_status_field(status, "VmRSS") / 1024.0,
                         python_blocks=sys.getallocatedblocks(), gc_objects=len(gc.get_objects()),
                         threads=_status_field(status, "Threads"), malloc_in_use_mb=in_use,

@@ -6,7 +6,7 @@ import time
 import pytest
 
 from par4_ros import memory_probe
-from par4_ros.memory_probe import MemoryProbe, probe_from_environment, sample_memory
+from par4_ros.memory_probe import MemoryProbe, probe_from_environment, release_free_memory, sample_memory
 
 def _libc():
     libc = memory_probe._LIBC
@@ -44,19 +44,6 @@ def test_a_c_allocation_shows_in_use_and_not_as_python_blocks():
     assert after.malloc_in_use_mb - before.malloc_in_use_mb < 2.0
 
 
-@glibc
-def test_trim_gives_the_allocators_free_memory_back():
-    libc = _libc()
-    blocks = [libc.malloc(4096) for _ in range(20_000)]
-    for block in blocks[:-1]:  # the last one pins the heap's top: only trim can return the rest
-        libc.free(block)
-    held = sample_memory()
-    assert held.malloc_free_mb > 60.0
-    trimmed = sample_memory(trim=True)
-    assert trimmed.rss_after_trim_mb < held.rss_mb - 40.0
-    libc.free(blocks[-1])
-
-
 def test_the_probe_writes_a_line_per_period_until_stopped(tmp_path):
     probe = probe_from_environment("trajectory", {"PAR4_MEMORY_PROBE": str(tmp_path),
                                                   "PAR4_MEMORY_PROBE_PERIOD": "0.05"})
@@ -86,3 +73,20 @@ def test_unset_means_no_probe():
     assert probe_from_environment("kinematics", {}) is None
     with pytest.raises(ValueError):
         MemoryProbe("/tmp/x.jsonl", period=0.0)
+
+
+@glibc
+def test_release_free_memory_returns_what_the_heap_held():
+    libc = _libc()
+    blocks = (ctypes.c_void_p * 20_000)()
+    for k in range(len(blocks)):
+        blocks[k] = libc.malloc(4096)
+    for k in range(len(blocks) - 1):  # the last one pins the heap's top: only trim can return the rest
+        libc.free(blocks[k])
+    held = sample_memory()
+    assert held.malloc_free_mb > 60.0
+    assert release_free_memory()
+    after = sample_memory(trim=True)
+    assert after.rss_mb < held.rss_mb - 40.0 and after.rss_after_trim_mb < held.rss_mb - 40.0
+    assert after.malloc_in_use_mb == pytest.approx(held.malloc_in_use_mb, abs=1.0)
+    libc.free(blocks[-1])

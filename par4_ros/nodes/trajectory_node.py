@@ -64,6 +64,7 @@ from ..execution import (CycleMetricsData, CyclesFeedback, CycleWindow, DelayEst
                          Execution, GoalFailure, MoveFeedback, Piece, RobotFeedback, Settings, SilenceWatch,
                          StateBuffer, Timeline, default_parameters, finite_nonnegative)
 from ..goal_fields import FieldError, validate_goal
+from ..memory_probe import release_free_memory
 from ..motion_check import JointPlan
 from ..trajectory import CycleGeometry, PlanningError, ToolLimits
 from ..poses import DEFAULT_RULES, PoseRules
@@ -620,6 +621,7 @@ class TrajectoryNode(Node):
         finally:
             self._robot.states.stop()
             self._execution.release()
+            release_free_memory()  # the goal's plan arrays: RSS back to the node's working set (issue 16)
 
     # ------------------------------------------------------------------------------ run_cycles
     def _execute_run_cycles(self, goal_handle):
