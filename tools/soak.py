@@ -175,7 +175,7 @@ def main(argv=None) -> int:
     try:
         with open(out / "goals.log", "w") as log:
             counts = operate(args, t0 + args.minutes * 60.0, log)
-    except Exception as exc:  # reported with the figures
+    except (Exception, KeyboardInterrupt) as exc:  # reported with the figures (Ctrl-C: a soak ended early)
         error = repr(exc)
     finally:
         done.set()
