@@ -4,7 +4,7 @@ import time
 
 import numpy as np
 import pytest
-from builtin_interfaces.msg import Duration
+from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from drives_fixtures import quintic_move, wait_until
 from helpers import wait_for
@@ -407,3 +407,32 @@ def test_an_empty_trajectory_stops_the_stream_and_is_harmless_when_idle(bridge_n
     client.trajectory_pub.publish(JointTrajectory(joint_names=names))
     assert wait_until(lambda: node.master.mode == Mode.QUICK_STOP, 2.0), node.last_trajectory_result
     assert wait_until(lambda: _at_rest_after(client, 0.1) < 1e-4, 3.0)
+
+
+def test_a_stream_sent_back_to_back_plays_in_the_order_it_was_sent(bridge_node):
+    """The conveyor job sends a long piece and the short ones that continue it within a millisecond: the
+    bridge handled them concurrently, a short one reached the bus first, the long one then replaced it
+    (a trajectory replaces what starts at or after its own start) and the next was refused as starting
+    0.24 rad from the commanded position: a quick stop (par4_sim --job conveyor on 2 cores). The first
+    piece here is long (3 s, 1500 points: reading it takes longer than the short ones); the bridge with
+    its joint_trajectory callbacks in a reentrant group failed this 2 times of 2."""
+    node, client, channel = bridge_node
+    assert wait_until(lambda: client.latest_position() is not None, 5.0)
+    assert client.call("enable").success
+    q0 = node.master.commanded.copy()
+    names = ["joint_0", "joint_1", "joint_2", "joint_3"]
+    pieces, q, durations = [], q0, (3.0, 0.06, 0.06, 0.06)
+    for k, duration in enumerate(durations):
+        t, p, v, a = quintic_move(q, [0.05 * (-1) ** k, 0.04, -0.03, 0.02], duration)
+        pieces.append(trajectory_message(names, t, p, v, a, [0, 1, 2, 3]))
+        q = p[-1]
+    start = node.get_clock().now().nanoseconds * 1e-9 + 0.3
+    for message, offset in zip(pieces, np.cumsum((0.0,) + durations[:-1])):
+        seconds = start + float(offset)
+        message.header.stamp = Time(sec=int(seconds), nanosec=int(round((seconds % 1) * 1e9)))
+    for message in pieces:
+        client.trajectory_pub.publish(message)
+    assert wait_until(lambda: np.allclose(client.latest_position(), q, atol=2e-3), 9.0), \
+        (client.latest_position(), q, node.last_trajectory_result)
+    assert node.rejected_trajectories == 0 and node.master.mode != Mode.QUICK_STOP, node.last_trajectory_result
+    assert node.last_trajectory_result == "SUCCESS"

@@ -227,8 +227,10 @@ class CanBridgeNode(Node):
         self.playback_time_pub = self.create_publisher(TimeReference, "playback_time", depth)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         # Taken with each message's publisher GID: only the command sources move the robot.
+        # One at a time, in the order they came (a group of their own): each replaces what would start at or
+        # after its own start, so a stream's pieces handled out of order drop one another.
         self._trajectory_sub = IdentifiedSubscription(self, JointTrajectory, "joint_trajectory", self._on_trajectory,
-                                                      10, callback_group=ReentrantCallbackGroup())
+                                                      10, callback_group=MutuallyExclusiveCallbackGroup())
         # Gripper switches: only from the command sources, scheduled on the bus process's clock (gripper.py).
         self._gripper_sub = IdentifiedSubscription(self, GripperCommand, "gripper_command", self._on_gripper_command,
                                                    100, callback_group=ReentrantCallbackGroup())
