@@ -9,13 +9,18 @@ kinematics and the dynamic model (MotionChecker) as on the robot; the planner ru
 of the motion and sees only what the camera has delivered by then. Plan-level figures: the motion
 is not executed here (the simulated line of `par4_sim --job conveyor` measures it on drives).
 
-What bounds the picked fraction: a pick-place pair is two arches across at least 305 mm (0.141 s each
-at these limits: 12 ms vertical below the clearance at each end, the rest horizontal) and the two
-35 ms dwells, 0.353 s at best (170 pairs/min); the plans take 0.373 s on average at 150/min (the
-arches' share of the window's and tray's width). A part waits at most ~0.9 s (the window's 0.46 m
-less the pick's own travel): a queue with these arrivals and that patience loses ~6 % at 0.373 s,
-~3 % at 0.353 s, and needs ~0.30 s per pair for 0.5 %. One 60 s run (~155 parts) reads 0.995 only
-with no part lost.
+What bounds the picked fraction (`conveyor_picked_fraction_bound`, conveyor/bound.py): a clairvoyant
+queue on the bench's own parts, the best any schedule of these arches could do. Its service time is the
+floor of a pick-place pair: two plan_arch arches at full limits over the shortest crossing (305 mm less
+the parts' 30 mm lateral spread: 0.1335 s each) and the two 35 ms dwells, 0.337 s (178 pairs/min); its
+patience is the whole reachable stretch of the belt line from the kinematics (travel 0.126 to 1.074 m:
+1.9 s), not the configured 0.46 m window. Every real schedule is one of this relaxed problem, so the
+count it serves (exact, by dynamic programming) bounds the real one from above. On seed 11 it serves
+every part (1.0: the bound does not exclude the goal on the bench's own minute); over 8 minutes (seeds
+11-18) 0.9942. With the configured window as patience the same queue serves 0.978 (8 minutes): inside
+this window, 0.995 at 150 parts/min is out of reach of any schedule; a wider window could at best come
+to about 0.994 (and needs the camera's lookahead upstream of 0.37 m). One 60 s run (~155 parts) reads
+0.995 only with no part lost.
 """
 from __future__ import annotations
 
@@ -27,6 +32,7 @@ import numpy as np
 from . import Figure
 from ..config import _SOURCE_CONFIG, config_path, load_parameters
 from ..conveyor import ConveyorConfig, PickPlaceJob, plan_intercept
+from ..conveyor.bound import line_bound
 from ..conveyor.job import plan_ahead_run
 from ..conveyor.line import LineSettings, SimulatedLine
 from ..execution import Execution, RobotFeedback, Settings
@@ -55,6 +61,15 @@ def _run_line(settings: Settings, rate: float, seconds: float, seed: int = 7):
     plan_ahead_run(job, execution, line, np.append(home + [0, 0, config.lift_height], 0.0), 0.0, seconds)
     entered = [p for p in line.parts]  # noqa: C416 (parts still on the list)
     return job, line, entered
+
+
+def fraction_bound(settings: Settings, rate: float, seconds: float, seed: int) -> dict:
+    """The best picked fraction any schedule could reach on the parts of `_run_line(rate, seconds, seed)`
+    (the same line, start and seed): conveyor.bound's clairvoyant queue at LIMITS."""
+    params = _config_params()
+    line_settings = LineSettings.from_parameters(params)
+    line_settings.rate, line_settings.seed = rate, seed
+    return line_bound(settings.kinematics, ConveyorConfig.from_parameters(params), line_settings, LIMITS, seconds)
 
 
 def run() -> list[Figure]:
@@ -86,6 +101,29 @@ def run() -> list[Figure]:
     figures.append(Figure("conveyor_picked_fraction", fraction, "",
                           f"150 parts/min offered, {len(placed)} of {len(decided)} decided parts placed ({why}); "
                           f"goal >= 0.995"))
+    bound = fraction_bound(settings, 150.0, SIMULATED_S, seed=11)
+    floor = bound["floor"]
+    how = (f"a clairvoyant queue whose service time is the floor of a pick-place pair, {floor.pair:.4f} s (2 x "
+           f"{floor.arch:.4f} s plan_arch over the shortest crossing {floor.crossing * 1e3:.0f} mm at full limits + "
+           f"{floor.dwells:.3f} s dwells), and whose patience is the whole reachable stretch of the belt "
+           f"({bound['stretch'][0]:.3f} to {bound['stretch'][1]:.3f} m of travel: {bound['patience']:.3f} s); an upper "
+           f"bound by construction (conveyor/bound.py)")
+
+    def verdict(value: float) -> str:
+        return "the goal 0.995 is above it" if value < 0.995 else "it does not exclude the goal 0.995"
+
+    figures.append(Figure(
+        "conveyor_picked_fraction_bound", bound["fraction"], "",
+        f"the best any schedule could reach on the same parts (150 parts/min, seed 11, {SIMULATED_S:g} s): "
+        f"{bound['served']} of {bound['parts']} in {how}; {verdict(bound['fraction'])}; with the configured pick "
+        f"window as patience instead: {bound['window_fraction']:.4f}"))
+    pooled = [fraction_bound(settings, 150.0, SIMULATED_S, seed=seed) for seed in range(11, 19)]
+    served, parts = sum(b["served"] for b in pooled), sum(b["parts"] for b in pooled)
+    in_window = sum(b["window_served"] for b in pooled)
+    figures.append(Figure(
+        "conveyor_picked_fraction_bound_8min", served / parts, "",
+        f"the same bound over 8 lines of {SIMULATED_S:g} s (seeds 11-18, 150 parts/min): {served} of {parts}; "
+        f"{verdict(served / parts)}; with the configured window as patience: {in_window / parts:.4f}"))
     relative = max(o.plan_relative_speed for o in placed)
     error = max(o.plan_position_error for o in placed)
     figures.append(Figure("conveyor_pick_relative_speed_mm_s", relative * 1e3, "mm/s",
