@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
+import json
 import math
 import os
 import pathlib
@@ -43,6 +44,12 @@ def parse_args(argv):
                         help="cycles: Adept cycles (default); conveyor: pick parts from a simulated belt")
     parser.add_argument("--cycles", type=int, default=10, help="Adept cycles to run (default 10)")
     parser.add_argument("--picks", type=int, default=10, help="parts to place with --job conveyor (default 10)")
+    parser.add_argument("--cancel-after", type=int, default=0, metavar="K",
+                        help="--job conveyor: cancel the goal once K parts are placed (a jerk-limited stop; the run "
+                             "then reports the CANCELED result; default 0: never)")
+    parser.add_argument("--line", action="append", default=[], metavar="NAME=VALUE",
+                        help="--job conveyor: set conveyor_sim.NAME (config/conveyor.yaml's conveyor_sim section, "
+                             "as YAML writes it: rate=60.0 parts/min, a float); repeatable")
     parser.add_argument("--speed", type=float, default=3.8, help="tool-point speed limit, m/s (paper: 3.8)")
     parser.add_argument("--acceleration", type=float, default=130.0,
                         help="tool-point acceleration limit, m/s^2 (paper: 130 = 13 G)")
@@ -59,6 +66,14 @@ def parse_args(argv):
         parser.error("--cycles must be at least 1")
     if args.picks < 1:
         parser.error("--picks must be at least 1")
+    if args.cancel_after < 0 or (args.cancel_after and args.cancel_after >= args.picks):
+        parser.error("--cancel-after must be 0 (never) or less than --picks")
+    args.line_parameters = {}
+    for item in args.line:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip() or not value.strip():
+            parser.error(f"--line {item!r}: expected NAME=VALUE (a conveyor_sim parameter)")
+        args.line_parameters[f"conveyor_sim.{name.strip()}"] = value.strip()
     if not (args.speed > 0 and args.acceleration > 0):
         parser.error("--speed and --acceleration must be positive")
     if not 0 < args.clearance <= 0.025:
@@ -81,7 +96,7 @@ def _recorded_topics() -> dict:
 
 
 def start_stack(out: pathlib.Path, namespace: str, job: str = "cycles",
-                sync_period: float | None = None) -> list[ManagedProcess]:
+                sync_period: float | None = None, line: dict | None = None) -> list[ManagedProcess]:
     params = [str(config_path(name)) for name in CONFIG_FILES if config_path(name).exists()]
     overrides = {
         # Real-time bus: the bus process (drives/bus_process.py: SYNC, safety, simulated drives, no
@@ -95,6 +110,7 @@ def start_stack(out: pathlib.Path, namespace: str, job: str = "cycles",
     nodes = NODES
     if job == "conveyor":
         nodes = NODES + ("conveyor_sim",)
+        overrides["conveyor_sim"] = dict(line or {})
         # The gripper's valve on joint_3's simulated drive (0x60FE:01 bit 16): gripper_command takes the
         # bus path of a real cell (conveyor_sim judges the grips from the same commands).
         overrides["can_bridge"]["gripper_output.joint"] = SIM_GRIPPER_JOINT
@@ -130,8 +146,10 @@ def _call_service(node, client, request, what: str, timeout: float):
     return future.result()
 
 
-def _run_goal(node, action, goal, feedback, name: str, accept_timeout: float, result_timeout: float):
-    """Send an action goal, wait for its result; Ctrl-C cancels it (a jerk-limited stop) first."""
+def _run_goal(node, action, goal, feedback, name: str, accept_timeout: float, result_timeout: float,
+              cancel_when=None):
+    """Send an action goal, wait for its result; Ctrl-C cancels it (a jerk-limited stop) first, and so
+    does `cancel_when()` turning true (checked as the goal's messages come in)."""
     import rclpy
 
     send = action.send_goal_async(goal, feedback_callback=feedback)
@@ -141,7 +159,15 @@ def _run_goal(node, action, goal, feedback, name: str, accept_timeout: float, re
         raise RuntimeError(f"{name} goal rejected")
     result_future = handle.get_result_async()
     try:
-        rclpy.spin_until_future_complete(node, result_future, timeout_sec=result_timeout)
+        deadline = time.monotonic() + result_timeout
+        canceled = cancel_when is None
+        while not result_future.done() and time.monotonic() < deadline:
+            rclpy.spin_until_future_complete(node, result_future, timeout_sec=0.05 if not canceled else
+                                             max(0.0, deadline - time.monotonic()))
+            if not canceled and cancel_when():
+                canceled = True
+                print(f"canceling the {name} goal (jerk-limited stop)", flush=True)
+                handle.cancel_goal_async()
     except KeyboardInterrupt:
         print("interrupted: canceling the goal (jerk-limited stop)", flush=True)
         cancel = handle.cancel_goal_async()
@@ -241,15 +267,20 @@ def operate_conveyor(args, namespace: str) -> dict:
         names = {PickEvent.PLACED: "placed", PickEvent.SKIPPED: "skipped", PickEvent.PICKED: "picked",
                  PickEvent.ABORTED: "aborted"}
 
+        placed = [0]
+
         def feedback(message):
             fb = message.feedback
             event = fb.last
+            placed[0] = fb.placed
             detail = (f"error at pick {event.measured_position_error * 1e3:.3f} mm" if event.status == PickEvent.PLACED
                       else event.reason)
             print(f"  {event.part_id}: {names.get(event.status, event.status)} ({fb.placed}/{args.picks} placed) "
                   f"{detail}", flush=True)
 
-        result = _run_goal(node, action, goal, feedback, "pick_place", args.timeout, args.timeout + 2.0 * args.picks)
+        cancel_when = (lambda: placed[0] >= args.cancel_after) if args.cancel_after > 0 else None
+        result = _run_goal(node, action, goal, feedback, "pick_place", args.timeout, args.timeout + 2.0 * args.picks,
+                           cancel_when)
     return {"code": _code_name(result.code.val), "message": result.code.message, "placed": result.placed,
             "skipped": result.skipped, "picks_per_minute": result.picks_per_minute,
             "picks": [(e.part_id, names.get(e.status, str(e.status)), e.reason, e.measured_position_error,
@@ -298,11 +329,12 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     names = NODES + (("conveyor_sim",) if args.job == "conveyor" else ())
     print(f"par4_sim: starting {', '.join(names)} (logs in {out / 'logs'})", flush=True)
-    processes = start_stack(out, args.namespace, args.job, args.sync_period)
+    processes = start_stack(out, args.namespace, args.job, args.sync_period, getattr(args, "line_parameters", None))
     outcome, status = None, 1
     try:
         outcome = operate(args, args.namespace) if args.job == "cycles" else operate_conveyor(args, args.namespace)
-        status = 0 if outcome["code"] == "SUCCESS" else 1
+        expected = "CANCELED" if args.job == "conveyor" and args.cancel_after > 0 else "SUCCESS"
+        status = 0 if outcome["code"] == expected else 1
     except KeyboardInterrupt:
         print("par4_sim: interrupted", flush=True)
         status = 130
@@ -323,6 +355,9 @@ def main(argv: list[str] | None = None) -> int:
     time.sleep(0.2)
     if args.job == "conveyor":
         from .conveyor_analysis import analyze, plot_pick
+
+        # the action's result as the cell controller got it (every decided part's outcome)
+        (out / "result.json").write_text(json.dumps(outcome, indent=2, default=lambda v: None) + "\n")
 
         try:
             picks, series = analyze(out / "bag")

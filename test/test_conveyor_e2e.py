@@ -1,72 +1,204 @@
 """The simulated line end to end: `par4_sim --job conveyor` starts kinematics, trajectory, can_bridge
-(simulated drives), cycle_recorder and conveyor_sim (belt, camera, gripper) as separate processes,
-runs the pick_place action for a few picks, and analyses the bag. Kept to 3 picks (CI time)."""
-import os
+(simulated drives), cycle_recorder, robot_visualizer and conveyor_sim (belt, camera, gripper) as separate
+processes, runs the pick_place action and cancels it once 3 parts are placed, and `par4-analyze`
+judges the bag.
+
+Sized for CI's 2 cores: 60 parts/min (a part every second or so: the planner and the camera have little
+to do), parts spread 0.1 m across a 0.15 m belt (about a quarter lie off it: skipped with that reason),
+at most 6 picks, cancelled after 3 placed. One run, about 30-60 s.
+
+What it asserts, through the real processes:
+- every decided part's outcome is in the action's result, with the same status as its pick event in
+  the bag; every skipped part has a reason; the parts off the belt are skipped as such;
+- every placed pick met its part: from the bag (joint_states through the forward kinematics, via
+  par4-analyze) the tool's position error during the grip dwell is <= 0.5 mm (the issue's bound) and
+  its speed relative to the part below 40 mm/s (the tool moves with the part; the simulated drives
+  settle the descent's last 0.05 mm in the dwell's first ms: see the assertion); on the plan the
+  relative speed is <= 5 mm/s; the simulated gripper found each part under the tool, within 1.5 mm of
+  its true position (camera noise and following error; a pick planned off its part fails here);
+- the gripper was switched by the bus: no gripper_command was refused by the bridge, each placed part
+  got one grip and one release, in that order;
+- the cancel stopped the robot: result CANCELED, no drive fault or quick stop, the joints at rest at
+  the end, no release for a part still held at the stop.
+
+Skipped only on a measured condition of the machine, never on the core count: the bridge paused its
+trajectory clock (missed SYNC periods, or a trajectory that reached it late: a belt does not pause),
+or the trajectory node itself did not run for longer than the gripper commands' lead (it said so in
+its log); a refused gripper command without such a stall fails.
+"""
+import json
+import math
+import re
 import subprocess
 
 import numpy as np
 import pytest
 
+from par4_msgs.msg import PickEvent
 from par4_ros.bag.reader import BagReader
-from par4_ros.conveyor_analysis import analyze
+from par4_ros.nodes.pick_place import GRIPPER_LEAD
 from par4_ros.processes import executable_path
 
 from test_sim_e2e import finish
 
-pytestmark = [
-    pytest.mark.flaky(reruns=1),  # five processes with a 500 Hz loop share the cores
-    # On two cores the simulated bridge misses SYNC periods and the nodes fall behind the belt whatever
-    # the job does (measured on this VM: 148-6271 missed periods, trajectories reaching the bridge up to
-    # 5 s late, the job ending TIMED_OUT or DRIVE_FAULT, also with the code of the session before): the
-    # run then says nothing about the job and cost 80 s of CI. It runs where there are more cores.
-    pytest.mark.skipif((os.cpu_count() or 1) <= 2, reason="the simulated line needs more than 2 cores: on 2 the "
-                       "bridge misses SYNC periods and the nodes fall behind the belt (see the module)"),
-]
+pytestmark = pytest.mark.flaky(reruns=1)  # six processes with a 500 Hz bus share the cores
 
 # s the bridge's playback delay may grow while the job runs for the grips to be judged: the simulated
 # bridge pauses its trajectory clock when it misses SYNC periods (a loaded machine), the belt does not,
 # and 3 mm of grip radius at 0.5 m/s is 6 ms
 PAUSE_TOLERANCE = 0.004
+PLACED = 3          # cancel once this many are placed
+MAX_PICKS = 6
+RELATIVE_SPEED = 5e-3   # m/s, the issue's bound (on the plan)
+MEASURED_RELATIVE_SPEED = 0.04  # m/s, measured on the simulated drives (see below): 6-23 mm/s seen
+POSITION_ERROR = 0.5e-3  # m, the issue's bound
+GRIPPER_ERROR = 1.5e-3   # m, the simulated gripper's view (the part's true position)
 
 
-def playback_delays(bag) -> np.ndarray:
+def pause_during_job(bag) -> float:
+    """s the bridge's playback delay grew by while the job streamed: the positive steps of drive_states'
+    playback_delay from the first joint_trajectory on (it goes back to 0 with each new stream, at the
+    start and after the stop: those are not pauses)."""
     with BagReader(bag) as reader:
-        return np.array([item.message.playback_delay for item in reader.messages(["/drive_states"])
-                         if hasattr(item.message, "playback_delay")])
+        data = reader.read(["/drive_states", "/joint_trajectory"])
+    first = min((item.log_time_ns for item in data.get("/joint_trajectory", [])), default=None)
+    if first is None:
+        return 0.0
+    delays = [item.message.playback_delay for item in sorted(data.get("/drive_states", []), key=lambda i: i.log_time_ns)
+              if item.log_time_ns >= first]
+    return float(sum(max(b - a, 0.0) for a, b in zip(delays, delays[1:]) if b > 0))
 
 
-def test_simulated_line_picks_parts_on_simulated_drives(tmp_path):
+def machine_stall(out) -> str:
+    """Why the run cannot be judged (the machine, not the job), or ''."""
+    growth = pause_during_job(out / "bag")
+    if growth > PAUSE_TOLERANCE:
+        return (f"the simulated bridge paused its trajectory clock by {growth * 1e3:.0f} ms during the job (missed SYNC "
+                "periods or a trajectory that came late: machine load); a belt does not pause")
+    log = (out / "logs" / "trajectory.log").read_text(errors="replace")
+    gap = re.search(r"longest monitor gap (\d+) ms", log)
+    if gap and float(gap.group(1)) * 1e-3 > GRIPPER_LEAD:
+        return (f"the trajectory node did not run for {gap.group(1)} ms (machine load), longer than the gripper "
+                f"commands' lead of {GRIPPER_LEAD * 1e3:.0f} ms")
+    return ""
+
+
+def _t(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def _stamp(header) -> float:
+    return _t(header.stamp)
+
+
+def test_simulated_line_picks_reports_and_cancels(tmp_path):
     out = tmp_path / "line"
-    command = executable_path("par4_sim") + ["--job", "conveyor", "--picks", "3", "--out", str(out)]
+    command = executable_path("par4_sim") + [
+        "--job", "conveyor", "--picks", str(MAX_PICKS), "--cancel-after", str(PLACED), "--out", str(out),
+        "--line", "rate=60.0", "--line", "lateral_spread=0.1", "--line", "seed=4"]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                start_new_session=True)
     code, output = finish(process, 180.0)
+    judge(out, code, output)
+
+
+def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
+    """The assertions on a run's outputs (par4_sim's exit code and output, its --out directory)."""
     assert "Traceback" not in output, output
-    with BagReader(out / "bag") as reader:
-        names = {s.name for s in reader.topics()}
-    for name in ("/part_detections", "/pick_events", "/gripper_command", "/joint_states", "/drive_states"):
-        assert name in names, (sorted(names), output)
-    # A conveyor needs a bus that keeps time: the simulated bridge pauses its trajectory clock when it
-    # misses SYNC periods (this process starved of CPU), the belt does not pause, and the robot then
-    # meets every part late. Such a run says nothing about the job.
-    delays = playback_delays(out / "bag")
-    streaming = delays[delays > 0]  # from the stream's first piece on (the job plans with that delay)
-    growth = float(streaming.max() - streaming[0]) if streaming.size else 0.0
-    if growth > PAUSE_TOLERANCE:
-        pytest.skip(f"the simulated bridge paused its trajectory clock by {growth * 1e3:.0f} ms during the job "
-                    "(missed SYNC periods: machine load); a belt does not pause, so the picks cannot be judged")
+    assert (out / "result.json").exists(), output  # the goal ran and ended (whatever its result)
+    reason = machine_stall(out)
+    if reason and stall_skips:
+        pytest.skip(f"{reason}: the picks cannot be judged")
     assert code == 0, output
-    assert "result: SUCCESS" in output and "ended uncleanly" not in output, output
-    assert "/gripper_state" in names
-    report, _ = analyze(out / "bag")
-    assert report.statuses.get("placed") == 3, report.lines()
-    assert report.grips == 3, report.lines()
-    assert (out / "analysis" / "pick.png").stat().st_size > 10_000
-    # every grip of the simulated gripper found its part under the tool, within the camera's noise and
-    # the drives' following error (the gripper sees the parts' true positions)
-    assert report.grips_without_part == 0, report.lines()
-    assert max(report.gripper_errors) < 2e-3, report.gripper_errors
-    measured = [p for p in report.picks if p.samples >= 2]
-    assert len(measured) == 3
-    assert max(p.position_error for p in measured) < 0.5e-3, report.lines()
-    assert max(p.relative_speed for p in measured) < 0.05, report.lines()
+    assert "result: CANCELED" in output and "ended uncleanly" not in output, output
+    result = json.loads((out / "result.json").read_text())
+    bridge_log = (out / "logs" / "can_bridge.log").read_text(errors="replace").splitlines()
+    refused = [line for line in bridge_log if "gripper_command" in line and "refused" in line]
+    assert not refused, refused
+
+    with BagReader(out / "bag") as reader:
+        data = reader.read(["/pick_events", "/gripper_command", "/joint_states", "/drive_states", "/gripper_state"])
+    events = {item.message.part_id: item.message for item in data.get("/pick_events", [])}
+    names = {PickEvent.PLACED: "placed", PickEvent.SKIPPED: "skipped", PickEvent.PICKED: "picked",
+             PickEvent.ABORTED: "aborted"}
+
+    # every decided part's outcome in the result, as the pick events in the bag say
+    outcomes = {part_id: (status, why) for part_id, status, why, _, _ in result["picks"]}
+    assert set(outcomes) == set(events), (sorted(outcomes), sorted(events))
+    for part_id, (status, why) in outcomes.items():
+        assert status == names[events[part_id].status], (part_id, status, events[part_id])
+        if status == "skipped":
+            assert why, part_id
+    statuses = [status for status, _ in outcomes.values()]
+    assert PLACED <= statuses.count("placed") < MAX_PICKS, outcomes
+    assert result["placed"] == statuses.count("placed") and result["skipped"] == statuses.count("skipped")
+    assert any(why.startswith("lies off the belt") for status, why in outcomes.values() if status == "skipped"), \
+        outcomes
+
+    # the picks, from the bag through par4-analyze
+    analysis = subprocess.run(executable_path("par4-analyze") + [str(out / "bag"), "--out", str(out / "report")],
+                              capture_output=True, text=True, timeout=120)
+    assert analysis.returncode == 0, analysis.stdout + analysis.stderr
+    report = json.loads((out / "report" / "conveyor.json").read_text())
+    placed = [p for p in report["picks"]]
+    assert len(placed) == statuses.count("placed"), report
+    for pick in placed:
+        assert pick["samples"] >= 2, pick  # joint_states inside the 35 ms dwell
+        assert pick["position_error"] <= POSITION_ERROR, (pick, analysis.stdout)
+        # Measured (finite differences of joint_states, 4-6 ms apart) the tool moves with its part: one not
+        # carried with the belt would show ~500 mm/s. Not within the 5 mm/s of the plan: the simulated
+        # drives' position loop (40 Hz) still settles the last 0.05 mm of the descent in the dwell's first
+        # ~5 ms (up to ~20 mm/s down), and their lockstep physics runs on the ideal SYNC grid while the
+        # stamps carry each SYNC's real send time (tens of us late: +-5 mm/s at 0.5 m/s).
+        assert pick["relative_speed"] <= MEASURED_RELATIVE_SPEED, (pick, analysis.stdout)
+    # on the plan, the issue's bound (the events the job published, in the bag)
+    for event in events.values():
+        if event.status == PickEvent.PLACED:
+            assert event.plan_relative_speed <= RELATIVE_SPEED and event.plan_position_error <= 1e-6, event
+    assert report["grips_without_part"] == 0, analysis.stdout
+    grips = [item.message for item in data.get("/gripper_state", []) if item.message.gripping]
+    assert grips and max(g.position_error for g in grips) < GRIPPER_ERROR, [g.position_error for g in grips]
+
+    # the gripper: one grip then one release per placed part; none for a part still held at the stop
+    commands: dict[str, list] = {}
+    for item in data.get("/gripper_command", []):
+        commands.setdefault(item.message.part_id, []).append((_stamp(item.message.header), item.message.grip))
+    delays = {item.message.part_id: item.message.delay for item in data.get("/gripper_command", [])
+              if not item.message.grip}
+    for part_id, (status, _) in outcomes.items():
+        switches = [grip for _, grip in sorted(commands.get(part_id, []))]
+        if status == "placed":
+            assert switches == [True, False], (part_id, switches)
+            # each switched at its dwell's start: the grip at the pick (the tool meets the part), the
+            # release one release time before the place ends, both on the plan clock the bridge plays
+            # with its playback delay (a few ms at most here: no pause); a switch stamped even one SYNC
+            # period (2 ms) off its dwell fails
+            (grip_at, _), (release_at, _) = sorted(commands[part_id])
+            event = events[part_id]
+            delay = _t(event.pick_time) - grip_at
+            assert 0.0 <= delay <= PAUSE_TOLERANCE + 1e-6, (part_id, delay)
+            assert abs(_t(event.place_time) - delays[part_id] - release_at - delay) < 1e-6, \
+                (part_id, _t(event.place_time) - delays[part_id] - release_at, delay)
+        elif status == "picked":  # carried when the stop came: still held
+            assert False not in switches, (part_id, switches)
+        elif status == "skipped":
+            assert not switches, (part_id, switches)
+
+    # the cancel stopped the robot: no fault or quick stop, at rest before the drives were disabled
+    states = [item.message for item in data.get("/drive_states", [])]
+    bad = {s.state_name for s in states} & {"QUICK_STOP_ACTIVE", "FAULT_REACTION_ACTIVE", "FAULT"}
+    assert not bad, bad
+    enabled_until = max(_stamp(s.header) for s in states if s.state_name == "OPERATION_ENABLED")
+    joint = [item.message for item in data.get("/joint_states", [])]
+    t = np.array([_stamp(m.header) for m in joint])
+    order = np.argsort(t, kind="stable")
+    t, joint = t[order], [joint[k] for k in order]
+    q = np.array([list(m.position[:4]) for m in joint])
+    # par4_sim disables the drives as soon as the result is in: the last joint states before, at rest
+    window = (t >= enabled_until - 0.015) & (t <= enabled_until)
+    assert window.sum() >= 2, window.sum()
+    assert np.ptp(q[window], axis=0).max() < 1e-4, np.ptp(q[window], axis=0)
+    speeds = np.array([list(m.velocity[:4]) for m in joint]) if len(joint[0].velocity) else None
+    if speeds is not None:
+        assert np.abs(speeds[window]).max() < 1e-2, speeds[window]  # rad/s
+    assert math.isfinite(result["picks_per_minute"])

@@ -137,6 +137,7 @@ class PickPlaceJob:
         self.failure: GoalFailure | None = None  # the planner's failure (the job then ends)
         self.measured_until = -math.inf        # plan time of the latest measured joints
         self.stall = 0.0                       # s: the longest recent gap between the monitor's ticks
+        self.max_stall = 0.0                   # s: the longest gap between the monitor's ticks in the run
         self.send = None                       # sends a piece at once (run_pick_place: the execution's outputs)
         self.stats = {"accepted": 0, "late": 0, "stale": 0}   # proposals taken, dropped as late, as stale
         self.wake = threading.Event()          # set on every new part (a threaded planner waits on it)
@@ -637,6 +638,7 @@ def run_pick_place(execution: Execution, settings: Settings, job: PickPlaceJob, 
         while ticks[0] < wall - STALL_MEMORY:
             ticks.pop(0)
         job.stall = float(np.max(np.diff(ticks))) if len(ticks) > 1 and planner is not None else 0.0
+        job.max_stall = max(job.max_stall, job.stall)
         if stopping and not math.isfinite(state["stop"]):
             state["stop"] = timeline.pieces[-1].start if timeline.pieces[-1].kind == "stop" else now
             job.switches = [s for s in job.switches if s.t < state["stop"]]
@@ -667,10 +669,14 @@ def run_pick_place(execution: Execution, settings: Settings, job: PickPlaceJob, 
     def on_measurements(t_plan: np.ndarray, q: np.ndarray) -> None:
         job.measured(t_plan, q)
 
+    # A stop starts gripper_lead after it is decided: the switches already announced (gripper_lead ahead)
+    # all come before it, none plays during the stop (a release mid-air).
+    stop_lead, execution.stop_lead = execution.stop_lead, gripper_lead
     try:
         record = execution.monitor(timeline, settings, tolerances.path, cancel_requested, on_tick, None,
                                    on_measurements=on_measurements, send_all=True)
     finally:
+        execution.stop_lead = stop_lead
         if planner is not None:
             planner.stop()
     code, message, _, _ = execution.finish(timeline, tolerances, record)

@@ -149,6 +149,10 @@ class Execution:
         self.logger = logger if logger is not None else logging.getLogger("par4_ros.execution")
         self.last_command: np.ndarray | None = None  # q where the last goal left the command at rest
         self.closing = False
+        # s from deciding a stop to its start (None: 50 ms, or the start delay if shorter). A job that
+        # announces timed actions ahead (the conveyor's gripper switches) sets it to that lead: every
+        # switch already announced then comes before the stop, none plays during it.
+        self.stop_lead: float | None = None
         self._busy_lock = threading.Lock()
         self._busy = False
 
@@ -267,7 +271,7 @@ class Execution:
     # ------------------------------------------------------------------------------ stop
     def stop(self, timeline: Timeline, settings: Settings, reason: str) -> Piece:
         """Jerk-limited stop along the planned path, taking over shortly from now."""
-        lead = min(0.05, settings.timing["start_delay"])
+        lead = min(0.05, settings.timing["start_delay"]) if self.stop_lead is None else self.stop_lead
         t_stop = self.now() - timeline.delay + lead  # plan time
         piece = timeline.piece_at(t_stop)
         if piece is None or t_stop >= timeline.end:

@@ -37,7 +37,10 @@ from .identity import IdentifiedActionServer
 STATUS = {"placed": PickEvent.PLACED, "skipped": PickEvent.SKIPPED, "picked": PickEvent.PICKED,
           "aborted": PickEvent.ABORTED}
 DETECTION_MEMORY = 5.0   # s: detections kept for a goal that starts after they came
-GRIPPER_LEAD = 0.05      # s: gripper commands go out this long before their planned time
+# s: gripper commands go out this long before their planned time: the trajectories' own transport margin
+# (timing.start_delay, 0.15 s), since a command that reaches the bridge late is not switched; a stop of
+# the job then starts as long after it is decided, so no switch already sent plays during it
+GRIPPER_LEAD = 0.15
 
 
 def conveyor_parameters() -> dict:
@@ -277,7 +280,8 @@ class PickPlaceServer:
         stats = job.stats
         node.get_logger().info(f"pick_place ended: {outcome.code.name} {outcome.message}; {counts['placed']} placed, "
                                f"{counts['skipped']} skipped; plans taken {stats['accepted']}, dropped {stats['late']} "
-                               f"as too late, {stats['stale']} as stale; longest monitor gap {job.stall * 1e3:.0f} ms")
+                               f"as too late, {stats['stale']} as stale; longest monitor gap {job.max_stall * 1e3:.0f} ms "
+                               f"(gripper commands go out {GRIPPER_LEAD * 1e3:.0f} ms ahead)")
         from .trajectory_node import finish_goal
 
         result.code = error_code(outcome.code, outcome.message)
