@@ -171,12 +171,14 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
             assert switches == [True, False], (part_id, switches)
             # each switched at its dwell's start: the grip at the pick (the tool meets the part), the
             # release one release time before the place ends, both on the plan clock the bridge plays
-            # with its playback delay (a few ms at most here: no pause); a switch stamped even one SYNC
+            # with the playback delay it reported then (drive_states); a switch stamped even one SYNC
             # period (2 ms) off its dwell fails
             (grip_at, _), (release_at, _) = sorted(commands[part_id])
             event = events[part_id]
             delay = _t(event.pick_time) - grip_at
-            assert 0.0 <= delay <= PAUSE_TOLERANCE + 1e-6, (part_id, delay)
+            reported = {item.message.playback_delay for item in data.get("/drive_states", [])
+                        if abs(_stamp(item.message.header) - _t(event.pick_time)) < 0.1}
+            assert min(abs(delay - d) for d in reported) < 1e-6, (part_id, delay, sorted(reported))
             assert abs(_t(event.place_time) - delays[part_id] - release_at - delay) < 1e-6, \
                 (part_id, _t(event.place_time) - delays[part_id] - release_at, delay)
         elif status == "picked":  # carried when the stop came: still held
