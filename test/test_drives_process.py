@@ -134,3 +134,38 @@ def test_a_node_that_asks_late_still_gets_every_sample_at_its_rate(bus):
     again, _ = bus.measurements_since(ticks[-1], due, spacing)
     assert all(m.tick > ticks[-1] for m in again)
     assert all(np.all(np.isfinite(m.position)) for m in late)
+
+
+@pytest.mark.parametrize("bus", [{"params": {"feedforward": "full"}}], indirect=True)
+def test_trajectories_with_the_full_torque_model_are_taken_in_the_order_they_came(bus):
+    """With feedforward full each trajectory's torques take a while, so the bus process checks them off
+    its request loop; it did so in a thread each, and a short piece sent right after a long one was
+    queued first, then dropped by the long one (which replaces what starts at or after its start)."""
+    import threading
+
+    q0 = bus.commanded
+    long_move = quintic_move(q0, [0.1, -0.1, 0.1, -0.1], 1.0)
+    short_move = quintic_move(long_move[1][-1], [0.05, 0.05, -0.05, 0.05], 0.1)
+    start = time.monotonic() + 0.3
+    answers = {}
+
+    def submit(name, move, at):
+        answers[name] = bus.submit_trajectory(*move, start_time=at)
+
+    sent = threading.Event()
+    send = bus.connection.send
+
+    def send_and_tell(message):
+        send(message)
+        if message[2] == "submit_trajectory":
+            sent.set()
+
+    bus.connection.send = send_and_tell
+    first = threading.Thread(target=submit, args=("long", long_move, start))
+    first.start()
+    assert sent.wait(5.0)  # the long one is on its way: the short one goes after it, before its answer
+    submit("short", short_move, start + float(long_move[0][-1]))
+    first.join(timeout=10.0)
+    assert answers["long"][0] == Code.SUCCESS and answers["short"][0] == Code.SUCCESS, answers
+    assert wait_until(lambda: np.allclose(bus.commanded, short_move[1][-1], atol=1e-6), 5.0, step=0.05), \
+        (bus.commanded, short_move[1][-1], long_move[1][-1])

@@ -26,6 +26,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import queue
 import signal
 import sys
 import threading
@@ -90,11 +91,13 @@ class BusServer:
         self._last_heard = time.monotonic()
         self._silence_latched = False
         self._closed = threading.Event()
+        self._submissions: queue.Queue = queue.Queue()  # trajectories, checked in the order they came
 
     # -- requests ---------------------------------------------------------------------------------
     def serve(self) -> None:
         watchdog = threading.Thread(target=self._watch_node, name="bus-node-watchdog", daemon=True)
         watchdog.start()
+        threading.Thread(target=self._submit_in_order, name="bus-submit", daemon=True).start()
         while not self._closed.is_set():
             try:
                 request = self.connection.recv()
@@ -102,13 +105,26 @@ class BusServer:
                 break  # the node is gone: stop the drives safely
             self._last_heard = time.monotonic()
             identifier, kind, name = request[0], request[1], request[2]
-            if name in SLOW or (name in ("submit_trajectory", "submit") and self.master.trajectory_torque_model):
+            if name in SLOW:
                 threading.Thread(target=self._answer, args=(request,), name=f"bus-{name}", daemon=True).start()
+            elif name in ("submit_trajectory", "submit") and self.master.trajectory_torque_model:
+                # Off this loop (the torque model takes a while per point), but one after the other in the
+                # order they came: each trajectory replaces what would start at or after its own start, so
+                # a stream's next piece checked before the one it follows would be dropped by it, and the
+                # piece after that refused (it starts elsewhere than the hole): a quick stop.
+                self._submissions.put(request)
             else:
                 self._answer(request)
             if kind == "server" and name == "close":
                 break
         self.close()
+
+    def _submit_in_order(self) -> None:
+        while True:
+            request = self._submissions.get()
+            if request is None:
+                return
+            self._answer(request)
 
     def _answer(self, request) -> None:
         identifier, kind, name, args, kwargs = request
@@ -241,6 +257,7 @@ class BusServer:
         if self._closed.is_set():
             return
         self._closed.set()
+        self._submissions.put(None)
         try:
             self.master.close()
         finally:
