@@ -28,9 +28,13 @@ class PickFigures:
     place_time: float
     pick_position: np.ndarray
     velocity: np.ndarray
-    relative_speed: float = math.nan       # m/s, max during the dwell (measured)
+    relative_speed: float = math.nan       # m/s, max during the dwell (measured, finite differences)
     position_error: float = math.nan       # m, max during the dwell (measured)
     samples: int = 0
+    # m/s: the least-squares slope of tool minus part over the dwell (measured, 3 samples or more): the
+    # speed at the dwell's own time scale, which a stamp's jitter of tens of us (0.5 m/s x 40 us is 5 mm/s
+    # over one 4 ms difference) does not reach
+    dwell_relative_speed: float = math.nan
 
 
 @dataclass
@@ -59,6 +63,10 @@ class ConveyorReport:
             err = np.array([p.position_error for p in measured])
             out.append(f"relative speed in the grip dwell (joint_states, FK): max {rel.max() * 1e3:.2f} mm/s, "
                        f"mean {rel.mean() * 1e3:.2f} mm/s over {len(measured)} picks")
+            slopes = np.array([p.dwell_relative_speed for p in measured if math.isfinite(p.dwell_relative_speed)])
+            if slopes.size:
+                out.append(f"relative speed over the grip dwell (least-squares slope of tool minus part): max "
+                           f"{slopes.max() * 1e3:.2f} mm/s")
             out.append(f"position error at pick (joint_states, FK, against the part as planned): max "
                        f"{err.max() * 1e3:.3f} mm, mean {err.mean() * 1e3:.3f} mm")
         if self.grips:
@@ -133,6 +141,10 @@ def analyze(path, model: Par4Model | None = None) -> tuple[ConveyorReport, dict]
             tt, XX = t[inside], X[inside, :3]
             expected = pick.pick_position + (tt - pick.pick_time)[:, None] * pick.velocity
             pick.position_error = float(np.max(np.linalg.norm(XX - expected, axis=1)))
+            if len(tt) >= 3:
+                centred = tt - tt.mean()
+                slope = centred @ (XX - expected) / float(centred @ centred)
+                pick.dwell_relative_speed = float(np.linalg.norm(slope))
             dt = np.diff(tt)
             ok = dt > 1e-4
             if ok.any():
@@ -197,7 +209,8 @@ def conveyor_section(bag, out: pathlib.Path | None, plot: bool = True) -> list[s
                    "grips": report.grips, "grips_without_part": report.grips_without_part,
                    "picks": [{"part_id": p.part_id, "pick_time": p.pick_time, "place_time": p.place_time,
                               "relative_speed": p.relative_speed, "position_error": p.position_error,
-                              "samples": p.samples} for p in report.picks]}
+                              "dwell_relative_speed": p.dwell_relative_speed, "samples": p.samples}
+                             for p in report.picks]}
         (out / "conveyor.json").write_text(json.dumps(figures, indent=2, default=lambda v: None) + "\n")
         if plot:
             path = plot_pick(report, series, out)

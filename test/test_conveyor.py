@@ -240,10 +240,15 @@ def test_par4_analyze_reports_the_conveyor_figures_of_a_pick_bag(tmp_path, capsy
         msg_time.sec, msg_time.nanosec = int(t), int(round((t - int(t)) * 1e9))
 
     velocity = np.array([0.5, 0.0, 0.0])
-    picks = [("p1", 100.0, np.array([-0.1, -0.1525, -0.875]), 0.0), ("p2", 100.4, np.array([-0.05, -0.1525, -0.875]), 1e-3)]
+    # (id, pick time, pose, lateral offset, the tool's speed along the belt beyond the part's, stamp jitter):
+    # p3 drifts 4 mm/s ahead of its part with its joint states stamped 40 us off every other sample (as
+    # the simulated drives' lockstep physics against late SYNCs)
+    picks = [("p1", 100.0, np.array([-0.1, -0.1525, -0.875]), 0.0, 0.0, 0.0),
+             ("p2", 100.4, np.array([-0.05, -0.1525, -0.875]), 1e-3, 0.0, 0.0),
+             ("p3", 100.8, np.array([0.0, -0.1525, -0.875]), 0.0, 0.004, 4e-5)]
     bag = tmp_path / "bag"
     messages = []
-    for part_id, t, position, offset in picks:
+    for part_id, t, position, offset, drift, jitter in picks:
         event = PickEvent(part_id=part_id, belt="infeed", status=PickEvent.PLACED, pick_index=len(messages))
         stamp(event.header.stamp, t)
         stamp(event.pick_time, t)
@@ -254,11 +259,11 @@ def test_par4_analyze_reports_the_conveyor_figures_of_a_pick_bag(tmp_path, capsy
         command = GripperCommand(grip=True, part_id=part_id, delay=0.035)
         stamp(command.header.stamp, t)
         messages.append(("/gripper_command", "par4_msgs/msg/GripperCommand", t - 0.05, command))
-        for tt in np.arange(t - 0.05, t + 0.08, 0.004):
-            X = np.append(position + velocity * (tt - t) + [0.0, offset, 0.0], 0.0)
+        for k, tt in enumerate(np.arange(t - 0.05, t + 0.08, 0.004)):
+            X = np.append(position + velocity * (tt - t) + [drift * (tt - t), offset, 0.0], 0.0)
             state = JointState(name=list(settings.model.joint_names),
                                position=settings.kinematics.inverse(X[None, :]).q[0].tolist())
-            stamp(state.header.stamp, tt)
+            stamp(state.header.stamp, tt + jitter * (k % 2))
             messages.append(("/joint_states", "sensor_msgs/msg/JointState", tt, state))
     skipped = PickEvent(part_id="p3", belt="infeed", status=PickEvent.SKIPPED,
                         reason="leaves the pick window before it can be reached (at 0.9 m)")
@@ -271,11 +276,17 @@ def test_par4_analyze_reports_the_conveyor_figures_of_a_pick_bag(tmp_path, capsy
             writer.write(channels[topic], int(t * 1e9), serialize_message(msg))
     assert main([str(bag), "--out", str(tmp_path / "out"), "--no-plots"]) == 0
     text = capsys.readouterr().out
-    assert "conveyor picking:" in text and "2 placed" in text and "1 skipped" in text, text
+    assert "conveyor picking:" in text and "3 placed" in text and "1 skipped" in text, text
     assert "1 leaves the pick window before it can be reached" in text, text
     report = __import__("json").loads((tmp_path / "out" / "conveyor.json").read_text())
     errors = {p["part_id"]: p["position_error"] for p in report["picks"]}
     assert errors["p1"] < 1e-6 and abs(errors["p2"] - 1e-3) < 1e-5, errors
+    # the relative speed sample to sample, and over the dwell (least-squares slope): the jitter of the
+    # stamps shows in the first (0.5 m/s x 40 us over 4 ms: ~5 mm/s more), hardly in the second
+    figures = {p["part_id"]: p for p in report["picks"]}
+    assert figures["p1"]["relative_speed"] < 1e-6 and figures["p1"]["dwell_relative_speed"] < 1e-6, figures["p1"]
+    assert figures["p3"]["relative_speed"] > 8e-3, figures["p3"]
+    assert abs(figures["p3"]["dwell_relative_speed"] - 4e-3) < 0.5e-3, figures["p3"]
 
 
 def test_intercepts_use_the_limits_left_by_the_drift_and_stay_within_them():

@@ -12,9 +12,9 @@ What it asserts, through the real processes:
   the bag; every skipped part has a reason; the parts off the belt are skipped as such;
 - every placed pick met its part: from the bag (joint_states through the forward kinematics, via
   par4-analyze) the tool's position error during the grip dwell is <= 0.5 mm (the issue's bound) and
-  its speed relative to the part below 40 mm/s (the tool moves with the part; the simulated drives
-  settle the descent's last 0.05 mm in the dwell's first ms: see the assertion); on the plan the
-  relative speed is <= 5 mm/s; the simulated gripper found each part under the tool, within 1.5 mm of
+  its speed relative to the part over the dwell (least-squares slope) <= 5 mm/s, sample to sample
+  below 100 mm/s (the simulated drives settle the descent's last 0.05 mm in the dwell's first ms, and
+  the stamps jitter: see the assertion); on the plan the relative speed is <= 5 mm/s; the simulated gripper found each part under the tool, within 1.5 mm of
   its true position (camera noise and following error; a pick planned off its part fails here);
 - the gripper was switched by the bus: no gripper_command was refused by the bridge, each placed part
   got one grip and one release, in that order;
@@ -50,7 +50,7 @@ PAUSE_TOLERANCE = 0.004
 PLACED = 3          # cancel once this many are placed
 MAX_PICKS = 6
 RELATIVE_SPEED = 5e-3   # m/s, the issue's bound (on the plan)
-MEASURED_RELATIVE_SPEED = 0.04  # m/s, measured on the simulated drives (see below): 6-23 mm/s seen
+MEASURED_RELATIVE_SPEED = 0.1  # m/s, sample to sample on the simulated drives (see below): 6-29 mm/s seen
 POSITION_ERROR = 0.5e-3  # m, the issue's bound
 GRIPPER_ERROR = 1.5e-3   # m, the simulated gripper's view (the part's true position)
 
@@ -145,11 +145,14 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
     for pick in placed:
         assert pick["samples"] >= 2, pick  # joint_states inside the 35 ms dwell
         assert pick["position_error"] <= POSITION_ERROR, (pick, analysis.stdout)
-        # Measured (finite differences of joint_states, 4-6 ms apart) the tool moves with its part: one not
-        # carried with the belt would show ~500 mm/s. Not within the 5 mm/s of the plan: the simulated
-        # drives' position loop (40 Hz) still settles the last 0.05 mm of the descent in the dwell's first
-        # ~5 ms (up to ~20 mm/s down), and their lockstep physics runs on the ideal SYNC grid while the
-        # stamps carry each SYNC's real send time (tens of us late: +-5 mm/s at 0.5 m/s).
+        # The relative speed over the dwell (the least-squares slope of tool minus part, measured) within the
+        # issue's 5 mm/s: the tool moves with its part (one not carried with the belt: ~500 mm/s; a drift
+        # 1 % off the belt's speed: 5 mm/s).
+        assert pick["dwell_relative_speed"] <= RELATIVE_SPEED, (pick, analysis.stdout)
+        # Sample to sample (finite differences 4-6 ms apart) it is not: the simulated drives' position loop
+        # (40 Hz) still settles the last 0.05 mm of the descent in the dwell's first ~5 ms (up to ~20 mm/s
+        # down), and their lockstep physics runs on the ideal SYNC grid while the stamps carry each SYNC's
+        # real send time (0.2 ms late once: 0.1 mm at 0.5 m/s, 29 mm/s over one difference).
         assert pick["relative_speed"] <= MEASURED_RELATIVE_SPEED, (pick, analysis.stdout)
     # on the plan, the issue's bound (the events the job published, in the bag)
     for event in events.values():
