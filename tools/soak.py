@@ -106,6 +106,8 @@ def operate(args, deadline: float, log) -> dict:
                   f"{len(result.cycle_times)} cycles", file=log, flush=True)
             if code != 1:
                 call("reset_fault")
+    except KeyboardInterrupt:  # Ctrl-C: the soak ends early with the goals counted so far
+        counts["interrupted"] = 1
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
