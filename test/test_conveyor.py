@@ -392,3 +392,32 @@ def test_a_part_upstream_of_the_window_is_met_at_the_window_start_without_holdin
         assert set(kinds[:kinds.index("pick")]) == {"hold"} and kinds[kinds.index("pick") + 1] == "place"
         met = float(belt.travel(job.pending[0].outcome.pick_pose))
         assert lo <= met <= lo + 1e-3, met
+
+
+def test_a_plan_slowed_by_a_stall_does_not_shut_the_job_out_for_good(settings):
+    """One plan that took a second (the machine stalled) set the next starts 1.5 s further ahead: every
+    part had left the window by then and was skipped, no plan was made whose time would replace it, and
+    the job skipped every part until it ended (par4_sim on 2 cores: 0 placed, 88 skipped). The planning
+    time of a plan now counts for LATENCY_MEMORY s only."""
+    from par4_ros.conveyor.job import LATENCY_MEMORY, Tail
+
+    config = conveyor_config()
+    belt = config.belts["infeed"]
+    robot, execution = SimulatedRobot.at_pose(settings, [0.0, -0.1525, -0.85, 0.0])
+    timeline = Timeline()
+    timeline.add(PickPlaceJob(config, settings, LIMITS)._hold_piece(  # noqa: SLF001
+        execution, np.array([0.0, -0.1525, -0.85, 0.0]), 10.0, 0.02))
+    middle = belt.origin[:2] + 0.45 * belt.unit[:2]  # inside the window, 0.38 m before its end
+
+    def propose_with(latency_age: float):
+        job = PickPlaceJob(config, settings, LIMITS)
+        job.adaptive, job.min_lookahead = True, 0.25  # a threaded planner on a real clock (run_pick_place)
+        job.latencies = [(time.monotonic() - latency_age, 1.0)]  # a plan that took 1 s
+        job.add_part(Part("mid", "infeed", np.array([middle[0], middle[1], -0.875, 0.0]), 10.0))
+        proposal = job.propose(execution, Tail.of(timeline), 10.0)
+        return job, proposal
+
+    job, proposal = propose_with(0.0)  # just now: starts 1.5 s ahead, the part is gone by then
+    assert proposal is None and [o.reason for o in job.outcomes] == ["left the pick window before the robot was free"]
+    job, proposal = propose_with(LATENCY_MEMORY + 0.5)  # long ago: planned as usual
+    assert proposal is not None and proposal.record[0].id == "mid" and not job.outcomes

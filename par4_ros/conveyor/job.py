@@ -33,6 +33,7 @@ MIN_MARGIN = 0.1         # s of planned motion beyond the start delay, always on
                          # tick and the machine's scheduling jitter; planning runs in a thread of its own)
 MEASURE_WAIT = 0.5       # s after a release that a pick's outcome waits for the joint states of its grip dwell
 STALL_MEMORY = 3.0       # s of the monitor's ticks whose longest gap sets the margin (a loaded machine)
+LATENCY_MEMORY = 3.0     # s the planning time of a proposal counts for the next plans' start lead
 PLANNER_IDLE = 0.01      # s the planner thread waits when nothing is due (a new detection wakes it)
 WINDOW_START_ATTEMPTS = 4  # arches planned at most to meet a part at the window's start (from rest)
 WINDOW_START_BIAS = 2e-4   # m inside the window that such a meeting aims at
@@ -129,7 +130,8 @@ class PickPlaceJob:
         self.guess = InterceptGuess()          # lead times of the last pick arch ...
         self.place_guess = InterceptGuess()    # ... and of the last place arch (the corrections stay small)
         self.plan_times: list[float] = []     # ms of each placed pick's planning (both arches and checks)
-        self.latencies: list[float] = []      # s from starting a step's plan to its proposal (a threaded planner)
+        # (monotonic time, s) from starting a step's plan to its proposal (a threaded planner)
+        self.latencies: list[tuple[float, float]] = []
         self.min_lookahead = 0.0               # s: run_pick_place sets the start delay plus a margin
         self.adaptive = False                  # real time: lookahead and start lead grow with the planning time
         self.delay = 0.0                       # s: the bridge's playback delay (wall = plan + delay)
@@ -223,10 +225,15 @@ class PickPlaceJob:
 
     def planning_latency(self) -> float:
         """s a plan may take from the moment it is started until it is on the timeline (a threaded
-        planner on a real clock: 1.5 x the slowest of the last few plans, both arches and checks)."""
+        planner on a real clock: 1.5 x the slowest of the last few plans of the last LATENCY_MEMORY s,
+        both arches and checks). They age out: one plan slowed by a stall of the machine (a second)
+        would otherwise set every later start so far ahead that each part had left the window by then,
+        no plan would be made to replace it, and the job would skip every part from then on."""
         if not self.adaptive:
             return 0.0
-        return 1.5 * max(self.latencies[-5:], default=0.02) + 0.02
+        now = time.monotonic()
+        recent = [latency for when, latency in self.latencies[-5:] if now - when < LATENCY_MEMORY]
+        return 1.5 * max(recent, default=0.02) + 0.02
 
     @property
     def lookahead(self) -> float:
@@ -579,7 +586,8 @@ class PlannerThread:
                 try:
                     proposal = job.propose(self.execution, tail, now)
                     if proposal is not None:
-                        job.latencies.append(time.monotonic() - started)
+                        finished = time.monotonic()
+                        job.latencies = job.latencies[-9:] + [(finished, finished - started)]
                 except GoalFailure as failure:
                     job.failure = failure
                     return
