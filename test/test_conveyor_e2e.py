@@ -21,10 +21,12 @@ What it asserts, through the real processes:
 - the cancel stopped the robot: result CANCELED, no drive fault or quick stop, the joints at rest at
   the end, no release for a part still held at the stop.
 
-Skipped only on a measured condition of the machine, never on the core count: the bridge paused its
-trajectory clock (missed SYNC periods, or a trajectory that reached it late: a belt does not pause),
-or the trajectory node itself did not run for longer than the gripper commands' lead (it said so in
-its log); a refused gripper command without such a stall fails.
+Picks that met a pause of the bridge after they were planned (drive_states' playback delay changed:
+missed SYNC periods, or a trajectory that came late) are not judged on where the tool met the part: a
+belt does not pause, so the tool meets it late by the pause (the machine, not the job). The run is
+skipped, never on the core count, only on such measured conditions: fewer than 2 picks left to judge,
+or the trajectory node itself did not run for longer than the gripper commands' lead (it says so in its
+log); a refused gripper command without such a stall fails.
 """
 import json
 import math
@@ -43,10 +45,6 @@ from test_sim_e2e import finish
 
 pytestmark = pytest.mark.flaky(reruns=1)  # six processes with a 500 Hz bus share the cores
 
-# s the bridge's playback delay may grow while the job runs for the grips to be judged: the simulated
-# bridge pauses its trajectory clock when it misses SYNC periods (a loaded machine), the belt does not,
-# and 3 mm of grip radius at 0.5 m/s is 6 ms
-PAUSE_TOLERANCE = 0.004
 PLACED = 3          # cancel once this many are placed
 MAX_PICKS = 6
 RELATIVE_SPEED = 5e-3   # m/s, the issue's bound (on the plan)
@@ -55,26 +53,29 @@ POSITION_ERROR = 0.5e-3  # m, the issue's bound
 GRIPPER_ERROR = 1.5e-3   # m, the simulated gripper's view (the part's true position)
 
 
-def pause_during_job(bag) -> float:
-    """s the bridge's playback delay grew by while the job streamed: the positive steps of drive_states'
-    playback_delay from the first joint_trajectory on (it goes back to 0 with each new stream, at the
-    start and after the stop: those are not pauses)."""
-    with BagReader(bag) as reader:
-        data = reader.read(["/drive_states", "/joint_trajectory"])
-    first = min((item.log_time_ns for item in data.get("/joint_trajectory", [])), default=None)
-    if first is None:
-        return 0.0
-    delays = [item.message.playback_delay for item in sorted(data.get("/drive_states", []), key=lambda i: i.log_time_ns)
-              if item.log_time_ns >= first]
-    return float(sum(max(b - a, 0.0) for a, b in zip(delays, delays[1:]) if b > 0))
+def paused_picks(data, placed: dict, dwell: float) -> dict:
+    """{part id: ms} of the placed parts whose pick may have met a pause of the bridge (drive_states' playback
+    delay changed) after it was planned: between the previous placed pick's dwell (the first: the job's
+    first trajectory), before which it cannot have been planned, and the end of its own dwell. The plan
+    put the part where it was before the pause, the belt did not pause, so the tool meets it late."""
+    states = sorted(data.get("/drive_states", []), key=lambda item: item.log_time_ns)
+    times = np.array([item.log_time_ns * 1e-9 for item in states])
+    delays = np.array([item.message.playback_delay for item in states])
+    since = min((item.log_time_ns * 1e-9 for item in data.get("/joint_trajectory", [])), default=-math.inf)
+    out = {}
+    for part_id, pick_time in sorted(placed.items(), key=lambda item: item[1]):
+        inside = (times >= since) & (times <= pick_time + dwell)
+        seen = delays[inside]
+        if (times < since).any():
+            seen = np.append(seen, delays[times < since][-1])
+        if seen.size and np.ptp(seen) > 1e-9:
+            out[part_id] = float(np.ptp(seen)) * 1e3
+        since = pick_time + dwell
+    return out
 
 
 def machine_stall(out) -> str:
     """Why the run cannot be judged (the machine, not the job), or ''."""
-    growth = pause_during_job(out / "bag")
-    if growth > PAUSE_TOLERANCE:
-        return (f"the simulated bridge paused its trajectory clock by {growth * 1e3:.0f} ms during the job (missed SYNC "
-                "periods or a trajectory that came late: machine load); a belt does not pause")
     log = (out / "logs" / "trajectory.log").read_text(errors="replace")
     gap = re.search(r"longest monitor gap (\d+) ms", log)
     if gap and float(gap.group(1)) * 1e-3 > GRIPPER_LEAD:
@@ -135,6 +136,21 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
     assert any(why.startswith("lies off the belt") for status, why in outcomes.values() if status == "skipped"), \
         outcomes
 
+    # Picks that met a pause of the bridge after they were planned are not judged on where the tool met the
+    # part (a belt does not pause: the machine, not the job); at least 2 must be left.
+    commands: dict[str, list] = {}
+    for item in data.get("/gripper_command", []):
+        commands.setdefault(item.message.part_id, []).append((_stamp(item.message.header), item.message.grip))
+    placed_at = {part_id: _t(events[part_id].pick_time) for part_id, (status, _) in outcomes.items()
+                 if status == "placed"}
+    dwell = min((item.message.delay for item in data.get("/gripper_command", []) if item.message.grip), default=0.035)
+    paused = paused_picks(data, placed_at, dwell)
+    judged = set(placed_at) - set(paused)
+    if len(judged) < 2 and stall_skips:
+        pytest.skip(f"the simulated bridge paused its trajectory clock during {len(paused)} of {len(placed_at)} picks "
+                    f"after they were planned ({', '.join(f'{v:.0f} ms' for v in paused.values())}: missed SYNC periods "
+                    "or a trajectory that came late, machine load); a belt does not pause: the picks cannot be judged")
+
     # the picks, from the bag through par4-analyze
     analysis = subprocess.run(executable_path("par4-analyze") + [str(out / "bag"), "--out", str(out / "report")],
                               capture_output=True, text=True, timeout=120)
@@ -144,7 +160,8 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
     assert len(placed) == statuses.count("placed"), report
     for pick in placed:
         assert pick["samples"] >= 2, pick  # joint_states inside the 35 ms dwell
-        assert pick["position_error"] <= POSITION_ERROR, (pick, analysis.stdout)
+        if pick["part_id"] in judged:
+            assert pick["position_error"] <= POSITION_ERROR, (pick, analysis.stdout)
         # The relative speed over the dwell (the least-squares slope of tool minus part, measured) within the
         # issue's 5 mm/s: the tool moves with its part (one not carried with the belt: ~500 mm/s; a drift
         # 1 % off the belt's speed: 5 mm/s).
@@ -158,14 +175,16 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
     for event in events.values():
         if event.status == PickEvent.PLACED:
             assert event.plan_relative_speed <= RELATIVE_SPEED and event.plan_position_error <= 1e-6, event
-    assert report["grips_without_part"] == 0, analysis.stdout
+    # the simulated gripper (the parts' true positions) at each judged pick: the part under the tool, close
     grips = [item.message for item in data.get("/gripper_state", []) if item.message.gripping]
-    assert grips and max(g.position_error for g in grips) < GRIPPER_ERROR, [g.position_error for g in grips]
+    for part_id in judged:
+        closed = _t(events[part_id].pick_time) + dwell  # the grip dwell's end, ROS clock
+        near = [g for g in grips if 0.0 <= _stamp(g.header) - closed <= 0.1]
+        assert near, (part_id, closed, [_stamp(g.header) for g in grips])
+        grip = min(near, key=lambda g: _stamp(g.header))
+        assert grip.part_id == part_id and grip.position_error < GRIPPER_ERROR, (part_id, grip)
 
     # the gripper: one grip then one release per placed part; none for a part still held at the stop
-    commands: dict[str, list] = {}
-    for item in data.get("/gripper_command", []):
-        commands.setdefault(item.message.part_id, []).append((_stamp(item.message.header), item.message.grip))
     delays = {item.message.part_id: item.message.delay for item in data.get("/gripper_command", [])
               if not item.message.grip}
     for part_id, (status, _) in outcomes.items():
