@@ -118,7 +118,8 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
     assert not refused, refused
 
     with BagReader(out / "bag") as reader:
-        data = reader.read(["/pick_events", "/gripper_command", "/joint_states", "/drive_states", "/gripper_state"])
+        data = reader.read(["/pick_events", "/gripper_command", "/joint_states", "/drive_states", "/gripper_state",
+                            "/joint_trajectory"])
     events = {item.message.part_id: item.message for item in data.get("/pick_events", [])}
     names = {PickEvent.PLACED: "placed", PickEvent.SKIPPED: "skipped", PickEvent.PICKED: "picked",
              PickEvent.ABORTED: "aborted"}
