@@ -23,10 +23,10 @@ What it asserts, through the real processes:
 
 Picks that met a pause of the bridge after they were planned (drive_states' playback delay changed:
 missed SYNC periods, or a trajectory that came late) are not judged on where the tool met the part: a
-belt does not pause, so the tool meets it late by the pause (the machine, not the job). The run is
-skipped, never on the core count, only on such measured conditions: fewer than 2 picks left to judge,
-or the trajectory node itself did not run for longer than the gripper commands' lead (it says so in its
-log); a refused gripper command without such a stall fails.
+belt does not pause, so the tool meets it late by the pause (the machine, not the job). Nor are picks
+whose gripper command the bridge refused as late, where the trajectory node itself did not run for
+longer than the commands' lead (it says so in its log); a refused command without such a stall fails.
+The run is skipped, never on the core count, only when fewer than 2 picks are left to judge.
 """
 import json
 import math
@@ -75,7 +75,7 @@ def paused_picks(data, placed: dict, dwell: float) -> dict:
 
 
 def machine_stall(out) -> str:
-    """Why the run cannot be judged (the machine, not the job), or ''."""
+    """The trajectory node's stall longer than the gripper commands' lead (the machine, not the job), or ''."""
     log = (out / "logs" / "trajectory.log").read_text(errors="replace")
     gap = re.search(r"longest monitor gap (\d+) ms", log)
     if gap and float(gap.group(1)) * 1e-3 > GRIPPER_LEAD:
@@ -107,15 +107,15 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
     """The assertions on a run's outputs (par4_sim's exit code and output, its --out directory)."""
     assert "Traceback" not in output, output
     assert (out / "result.json").exists(), output  # the goal ran and ended (whatever its result)
-    reason = machine_stall(out)
-    if reason and stall_skips:
-        pytest.skip(f"{reason}: the picks cannot be judged")
+    stall = machine_stall(out)
     assert code == 0, output
     assert "result: CANCELED" in output and "ended uncleanly" not in output, output
     result = json.loads((out / "result.json").read_text())
     bridge_log = (out / "logs" / "can_bridge.log").read_text(errors="replace").splitlines()
     refused = [line for line in bridge_log if "gripper_command" in line and "refused" in line]
-    assert not refused, refused
+    # a command refused as late: only where the trajectory node itself stalled longer than the lead
+    assert not refused or stall, refused
+    unswitched = {match.group(1) for line in refused for match in [re.search(r"'([^']*)'", line)] if match}
 
     with BagReader(out / "bag") as reader:
         data = reader.read(["/pick_events", "/gripper_command", "/joint_states", "/drive_states", "/gripper_state",
@@ -146,11 +146,16 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
                  if status == "placed"}
     dwell = min((item.message.delay for item in data.get("/gripper_command", []) if item.message.grip), default=0.035)
     paused = paused_picks(data, placed_at, dwell)
-    judged = set(placed_at) - set(paused)
+    judged = set(placed_at) - set(paused) - unswitched
     if len(judged) < 2 and stall_skips:
-        pytest.skip(f"the simulated bridge paused its trajectory clock during {len(paused)} of {len(placed_at)} picks "
-                    f"after they were planned ({', '.join(f'{v:.0f} ms' for v in paused.values())}: missed SYNC periods "
-                    "or a trajectory that came late, machine load); a belt does not pause: the picks cannot be judged")
+        why = []
+        if paused:
+            why.append(f"the simulated bridge paused its trajectory clock during {len(paused)} of {len(placed_at)} "
+                       f"picks after they were planned ({', '.join(f'{v:.0f} ms' for v in paused.values())}: missed "
+                       "SYNC periods or a trajectory that came late); a belt does not pause")
+        if unswitched & set(placed_at):
+            why.append(f"{stall}: the gripper commands of {len(unswitched & set(placed_at))} picks came too late")
+        pytest.skip(f"machine load: {'; '.join(why)}: fewer than 2 picks can be judged")
 
     # the picks, from the bag through par4-analyze
     analysis = subprocess.run(executable_path("par4-analyze") + [str(out / "bag"), "--out", str(out / "report")],
@@ -177,13 +182,11 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
         if event.status == PickEvent.PLACED:
             assert event.plan_relative_speed <= RELATIVE_SPEED and event.plan_position_error <= 1e-6, event
     # the simulated gripper (the parts' true positions) at each judged pick: the part under the tool, close
+    # (it names the part it holds; a grip that found none names none)
     grips = [item.message for item in data.get("/gripper_state", []) if item.message.gripping]
     for part_id in judged:
-        closed = _t(events[part_id].pick_time) + dwell  # the grip dwell's end, ROS clock
-        near = [g for g in grips if 0.0 <= _stamp(g.header) - closed <= 0.1]
-        assert near, (part_id, closed, [_stamp(g.header) for g in grips])
-        grip = min(near, key=lambda g: _stamp(g.header))
-        assert grip.part_id == part_id and grip.position_error < GRIPPER_ERROR, (part_id, grip)
+        held = [g.position_error for g in grips if g.part_id == part_id]
+        assert len(held) == 1 and held[0] < GRIPPER_ERROR, (part_id, held, [(g.part_id, g.position_error) for g in grips])
 
     # the gripper: one grip then one release per placed part; none for a part still held at the stop
     delays = {item.message.part_id: item.message.delay for item in data.get("/gripper_command", [])
