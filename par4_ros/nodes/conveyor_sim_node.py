@@ -34,6 +34,10 @@ from .pick_place import conveyor_parameters
 
 GRIP_RADIUS = 0.003  # m: a part this close to the tool (3D) when the vacuum builds up is held
 TOOL_WAIT = 0.5      # s a switch waits for the joint states of its time before it is decided anyway
+# s: the tool is known at a time only between joint states at most this far apart around it (200 Hz:
+# 5 ms; best-effort samples a starved process missed leave gaps, across which the tool, lifting off or
+# still coming down, is not where a straight line puts it)
+TOOL_GAP = 0.012
 
 
 class ConveyorSimNode(Node):
@@ -155,14 +159,18 @@ class ConveyorSimNode(Node):
 
     @staticmethod
     def _tool_at(tools: list, t: float):
-        """(t, tool pose) interpolated between the measurements around t (the nearest one outside)."""
+        """(t, tool pose) interpolated between the measurements around t; None where the tool is not
+        known then: no measurement on one side, or the two around t more than TOOL_GAP apart."""
         if not tools:
             return None
         stamps = np.array([stamp for stamp, _ in tools])
         k = int(np.searchsorted(stamps, t))
         if k == 0 or k == len(tools):
-            return tools[min(k, len(tools) - 1)]
+            nearest = tools[min(k, len(tools) - 1)]
+            return nearest if abs(nearest[0] - t) <= 1e-6 else None
         (t0, x0), (t1, x1) = tools[k - 1], tools[k]
+        if t1 - t0 > TOOL_GAP:
+            return None
         w = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
         return t, x0 + w * (x1 - x0)
 
@@ -191,8 +199,10 @@ class ConveyorSimNode(Node):
                 state.gripping = True
                 if best is not None:
                     state.position_error = error
-                self.get_logger().warning(f"grip for {command.part_id}: no part under the tool"
-                                          + (f" (nearest {error * 1e3:.1f} mm away)" if best is not None else ""))
+                self.get_logger().warning(f"grip for {command.part_id}: " + (
+                    "the tool's position then is unknown (no joint states around that time): nothing held"
+                    if tool is None else "no part under the tool"
+                    + (f" (nearest {error * 1e3:.1f} mm away)" if best is not None else "")))
         else:
             for part in self.line.parts:
                 if part.id == self.held:
