@@ -31,9 +31,9 @@ class PickFigures:
     relative_speed: float = math.nan       # m/s, max during the dwell (measured, finite differences)
     position_error: float = math.nan       # m, max during the dwell (measured)
     samples: int = 0
-    # m/s: the least-squares slope of tool minus part over the dwell (measured, 3 samples or more): the
-    # speed at the dwell's own time scale, which a stamp's jitter of tens of us (0.5 m/s x 40 us is 5 mm/s
-    # over one 4 ms difference) does not reach
+    # m/s: the slope of tool minus part over the dwell (measured, 3 samples or more; Theil-Sen, the median
+    # of the slopes between every two samples): the speed at the dwell's own time scale, which a stamp's
+    # jitter (0.5 m/s x 40 us is 5 mm/s over one 4 ms difference) or one late stamp does not reach
     dwell_relative_speed: float = math.nan
 
 
@@ -65,7 +65,7 @@ class ConveyorReport:
                        f"mean {rel.mean() * 1e3:.2f} mm/s over {len(measured)} picks")
             slopes = np.array([p.dwell_relative_speed for p in measured if math.isfinite(p.dwell_relative_speed)])
             if slopes.size:
-                out.append(f"relative speed over the grip dwell (least-squares slope of tool minus part): max "
+                out.append(f"relative speed over the grip dwell (Theil-Sen slope of tool minus part): max "
                            f"{slopes.max() * 1e3:.2f} mm/s")
             out.append(f"position error at pick (joint_states, FK, against the part as planned): max "
                        f"{err.max() * 1e3:.3f} mm, mean {err.mean() * 1e3:.3f} mm")
@@ -142,9 +142,12 @@ def analyze(path, model: Par4Model | None = None) -> tuple[ConveyorReport, dict]
             expected = pick.pick_position + (tt - pick.pick_time)[:, None] * pick.velocity
             pick.position_error = float(np.max(np.linalg.norm(XX - expected, axis=1)))
             if len(tt) >= 3:
-                centred = tt - tt.mean()
-                slope = centred @ (XX - expected) / float(centred @ centred)
-                pick.dwell_relative_speed = float(np.linalg.norm(slope))
+                # Theil-Sen: per axis the median of the slopes between every two samples, so one sample
+                # whose stamp is off (a SYNC 0.4 ms late: 0.2 mm at 0.5 m/s) does not move it
+                i, j = np.triu_indices(len(tt), 1)
+                rel = XX - expected
+                slopes = (rel[j] - rel[i]) / (tt[j] - tt[i])[:, None]
+                pick.dwell_relative_speed = float(np.linalg.norm(np.median(slopes, axis=0)))
             dt = np.diff(tt)
             ok = dt > 1e-4
             if ok.any():

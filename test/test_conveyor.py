@@ -281,7 +281,7 @@ def test_par4_analyze_reports_the_conveyor_figures_of_a_pick_bag(tmp_path, capsy
     report = __import__("json").loads((tmp_path / "out" / "conveyor.json").read_text())
     errors = {p["part_id"]: p["position_error"] for p in report["picks"]}
     assert errors["p1"] < 1e-6 and abs(errors["p2"] - 1e-3) < 1e-5, errors
-    # the relative speed sample to sample, and over the dwell (least-squares slope): the jitter of the
+    # the relative speed sample to sample, and over the dwell (Theil-Sen slope): the jitter of the
     # stamps shows in the first (0.5 m/s x 40 us over 4 ms: ~5 mm/s more), hardly in the second
     figures = {p["part_id"]: p for p in report["picks"]}
     assert figures["p1"]["relative_speed"] < 1e-6 and figures["p1"]["dwell_relative_speed"] < 1e-6, figures["p1"]

@@ -5,22 +5,22 @@ judges the bag.
 
 Sized for CI's 2 cores: 60 parts/min (a part every second or so: the planner and the camera have little
 to do), parts spread 0.1 m across a 0.15 m belt (about a quarter lie off it: skipped with that reason),
-at most 6 picks, cancelled after 3 placed. One run, about 30-60 s.
+at most 6 picks, cancelled after 3 placed. One run, about 15-35 s.
 
 What it asserts, through the real processes:
 - every decided part's outcome is in the action's result, with the same status as its pick event in
   the bag; every skipped part has a reason; the parts off the belt are skipped as such;
 - every placed pick met its part: from the bag (joint_states through the forward kinematics, via
   par4-analyze) the tool's position error during the grip dwell is <= 0.5 mm (the issue's bound) and
-  its speed relative to the part over the dwell (least-squares slope) <= 5 mm/s, sample to sample
-  below 100 mm/s (the simulated drives settle the descent's last 0.05 mm in the dwell's first ms, and
-  the stamps jitter: see the assertion); on the plan the relative speed is <= 5 mm/s; at the grip the tool
+  its speed relative to the part over the dwell (Theil-Sen slope) <= 5 mm/s (not sample to sample:
+  the simulated drives settle the descent's last 0.05 mm in the dwell's first ms, and the stamps
+  jitter: see the assertion); on the plan the relative speed is <= 5 mm/s; at the grip the tool
   was within 1 mm of the part as the camera saw it (a pick planned off its part fails here), and the
   simulated gripper held a part;
 - the gripper was switched by the bus: no gripper_command was refused by the bridge, each placed part
-  got one grip and one release, in that order;
+  got one grip then one release, and no command was stamped after the stop's start;
 - the cancel stopped the robot: result CANCELED, no drive fault or quick stop, the joints at rest at
-  the end, no release for a part still held at the stop.
+  the end.
 
 Picks that met a pause of the bridge after they were planned (drive_states' playback delay changed:
 missed SYNC periods, or a trajectory that came late) are not judged on where the tool met the part: a
@@ -51,7 +51,6 @@ pytestmark = pytest.mark.flaky(reruns=1)  # six processes with a 500 Hz bus shar
 PLACED = 3          # cancel once this many are placed
 MAX_PICKS = 6
 RELATIVE_SPEED = 5e-3   # m/s, the issue's bound (on the plan)
-MEASURED_RELATIVE_SPEED = 0.1  # m/s, sample to sample on the simulated drives (see below): 6-29 mm/s seen
 POSITION_ERROR = 0.5e-3  # m, the issue's bound
 GRIPPER_ERROR = 1.0e-3   # m, tool to the part as detected at the grip (camera noise, following error)
 
@@ -186,15 +185,14 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
         assert pick["samples"] >= 2, pick  # joint_states inside the 35 ms dwell
         if pick["part_id"] in judged:
             assert pick["position_error"] <= POSITION_ERROR, (pick, analysis.stdout)
-        # The relative speed over the dwell (the least-squares slope of tool minus part, measured) within the
+        # The relative speed over the dwell (the Theil-Sen slope of tool minus part, measured) within the
         # issue's 5 mm/s: the tool moves with its part (one not carried with the belt: ~500 mm/s; a drift
         # 1 % off the belt's speed: 5 mm/s).
         assert pick["dwell_relative_speed"] <= RELATIVE_SPEED, (pick, analysis.stdout)
-        # Sample to sample (finite differences 4-6 ms apart) it is not: the simulated drives' position loop
-        # (40 Hz) still settles the last 0.05 mm of the descent in the dwell's first ~5 ms (up to ~20 mm/s
-        # down), and their lockstep physics runs on the ideal SYNC grid while the stamps carry each SYNC's
-        # real send time (0.2 ms late once: 0.1 mm at 0.5 m/s, 29 mm/s over one difference).
-        assert pick["relative_speed"] <= MEASURED_RELATIVE_SPEED, (pick, analysis.stdout)
+        # (Sample to sample, finite differences 4-6 ms apart, it is not, and not asserted: the simulated
+        # drives' position loop (40 Hz) still settles the last 0.05 mm of the descent in the dwell's first
+        # ~5 ms, up to ~20 mm/s down, and their lockstep physics runs on the ideal SYNC grid while the
+        # stamps carry each SYNC's real send time: 0.44 ms late once, 0.22 mm at 0.5 m/s, 49 mm/s.)
     # on the plan, the issue's bound (the events the job published, in the bag)
     for event in events.values():
         if event.status == PickEvent.PLACED:
@@ -238,10 +236,18 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
             assert min(abs(delay - d) for d in reported) < 1e-6, (part_id, delay, sorted(reported))
             assert abs(_t(event.place_time) - delays[part_id] - release_at - delay) < 1e-6, \
                 (part_id, _t(event.place_time) - delays[part_id] - release_at, delay)
-        elif status == "picked":  # carried when the stop came: still held
-            assert False not in switches, (part_id, switches)
         elif status == "skipped":
             assert not switches, (part_id, switches)
+
+    # No switch after the stop's start (its plan time, in the trajectory node's log): a switch already sent
+    # plays before the stop, none during it (a release mid-air). A part whose release came just before the
+    # stop counts as picked, not placed, when its release dwell had not ended.
+    log = (out / "logs" / "trajectory.log").read_text(errors="replace")
+    stop = re.search(r"stopping \(cancel requested\): [\d.]+ s from t = ([\d.]+)", log)
+    assert stop, log[-2000:]
+    late = [(part_id, stamp) for part_id, switches in commands.items() for stamp, _ in switches
+            if stamp > float(stop.group(1)) + 1e-3]  # (the log's time to the ms)
+    assert not late, (float(stop.group(1)), late)
 
     # the cancel stopped the robot: no fault or quick stop, at rest before the drives were disabled
     states = [item.message for item in data.get("/drive_states", [])]
