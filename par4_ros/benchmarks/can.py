@@ -318,28 +318,85 @@ def stop_this_process(seconds: float) -> tuple[float, float]:
     return stopped, resumed
 
 
-def peak_tool_acceleration(model: Par4Model, times, q) -> float:
-    """Largest |tool acceleration| (m/s^2, xyz) along joint samples q (N, 4) at times (N,), by FK and
-    second differences on the samples' own (uneven) times."""
+LEAD_IN = 1.0          # s: the quintic from where the arms rest to the first cycle's start
+FELT_SPACING = 0.001   # s between the arm samples the felt acceleration and jerk are differenced at
+
+
+def adept_plan(q_now: np.ndarray, seconds: float):
+    """A joint trajectory as par4_sim's run_cycles sends it: the trajectory node's configured Adept cycle
+    and limits (config/trajectory.yaml), planned and checked by the trajectory core (MotionChecker,
+    torque scaling as configured), sampled at its sample period through the dynamics' inverse kinematics,
+    repeated back to back for `seconds`, after a LEAD_IN quintic from q_now to the cycle's start.
+    (times, q, qd, qdd, info): info has the plan's tool peaks, the cycle's duration and count."""
+    from ..execution.settings import Settings
+    from ..trajectory import CycleGeometry, plan_cycle
+
+    settings = Settings.load()
+    cfg = settings.cycle
+    geometry = CycleGeometry.adept(cfg["center"], cfg["length"], cfg["direction"], cfg["lift_height"],
+                                   cfg["clearance_height"], cfg["rotation"], cfg["dwell_time"],
+                                   touch_and_go=bool(cfg.get("touch_and_go", False)))
+    checked = settings.checker.plan(lambda limits: plan_cycle(geometry, limits), settings.limits,
+                                    allow_scaling=settings.torque_scaling)
+    if not checked.feasible:
+        raise RuntimeError(f"Adept cycle infeasible: {checked.message}")
+    samples = checked.trajectory.sample(settings.timing["sample_period"])
+    joints = settings.dynamics.torques(samples.X, samples.Xd, samples.Xdd)
+    t1, q1, qd1, qdd1 = samples.t, np.asarray(joints.q), np.asarray(joints.qd), np.asarray(joints.qdd)
+    duration = float(checked.duration)
+    count = max(1, int(seconds // duration))
+    lead = np.arange(0.0, LEAD_IN, settings.timing["sample_period"])
+    s = (lead / LEAD_IN)[:, None]
+    delta = q1[0] - q_now
+    parts_t, parts = [lead], [(q_now + delta * (10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5),
+                               delta * (30 * s ** 2 - 60 * s ** 3 + 30 * s ** 4) / LEAD_IN,
+                               delta * (60 * s - 180 * s ** 2 + 120 * s ** 3) / LEAD_IN ** 2)]
+    for k in range(count):
+        keep = slice(1, None) if k else slice(None)  # the shared junction sample once (repeat_piece)
+        parts_t.append(LEAD_IN + k * duration + t1[keep])
+        parts.append((q1[keep], qd1[keep], qdd1[keep]))
+    times = np.concatenate(parts_t)
+    q, qd, qdd = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    info = {"peaks": checked.tool_peaks, "duration": duration, "count": count, "time_scaling": checked.time_scaling,
+            "limits": settings.limits, "cycles_start": LEAD_IN, "cycles_end": LEAD_IN + count * duration}
+    return times, q, qd, qdd, info
+
+
+def tool_peaks_felt(model: Par4Model, times, q, spacing: float = FELT_SPACING) -> tuple[float, float, float]:
+    """(peak |tool acceleration| m/s^2, peak |tool jerk| m/s^3, time of the acceleration peak) along joint
+    samples q (N, 4) at evenly spaced times (N,) `spacing` apart, by FK and second and third differences."""
     from ..kinematics import Par4Kinematics
 
-    times, q = np.asarray(times, float), np.asarray(q, float)
-    X = np.asarray(Par4Kinematics(model).forward(q).X, float)[:, :3]
-    keep = np.all(np.isfinite(X), axis=1)
-    times, X = times[keep], X[keep]
-    velocity = np.gradient(X, times, axis=0)
-    acceleration = np.gradient(velocity, times, axis=0)
-    return float(np.max(np.linalg.norm(acceleration[2:-2], axis=1)))
+    X = np.asarray(Par4Kinematics(model).forward(np.asarray(q, float)).X, float)[:, :3]
+    acceleration = np.linalg.norm(np.diff(X, 2, axis=0), axis=1) / spacing ** 2
+    jerk = np.linalg.norm(np.diff(X, 3, axis=0), axis=1) / spacing ** 3
+    k = int(np.argmax(acceleration))
+    return float(acceleration[k]), float(np.max(jerk)), float(np.asarray(times)[k + 1])
 
 
-def bus_process_stream(period: float, seconds: float, stall: float = 0.1) -> dict:
+def felt_on_drive_clock(model: Par4Model, samples, start: float, end: float) -> tuple[float, float, float]:
+    """tool_peaks_felt of the arms as the drives' own loops sampled them (SimulatedDriveSet.arm_samples:
+    every step of each drive's fixed-rate clock, decimated to FELT_SPACING), between monotonic start and
+    end: evenly spaced in the drive's time, whatever the SYNCs did."""
+    grid_times = np.asarray(samples[0][0], float)
+    grid = grid_times[(grid_times >= start) & (grid_times <= end)]
+    q = np.column_stack([np.interp(grid, np.asarray(t, float), np.asarray(v, float)) for t, v in samples])
+    return tool_peaks_felt(model, grid, q, float(np.median(np.diff(grid))) if len(grid) > 1 else FELT_SPACING)
+
+
+def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrapolation: float | None = None,
+                       twin: bool = True) -> dict:
     """The layout of issue 14: master and simulated drives (physics on the wall clock: sim.lockstep
-    false) in the bus process, this process in the node's part. Halfway, this process is stopped for
-    `stall` s (SIGSTOP): the periods the bus misses meanwhile are can_node_stall_missed. The arms are
-    recorded at every SYNC for the peak tool acceleration the arms feel against the plan's."""
+    false) in the bus process, this process in the node's part, streaming `seconds` of Adept cycles
+    (adept_plan). Halfway, this process is stopped for `stall` s (SIGSTOP): the periods the bus misses
+    meanwhile are can_node_stall_missed. The arms are recorded on the drives' own clocks (every 1 ms)
+    for the peak tool acceleration and jerk they feel against the plan's. extrapolation: the
+    extrapolation_time (None: can.yaml's; 0: the drives hold and the stream pauses, as before)."""
     from ..drives.bus_client import BusClient
 
     params = _stream_parameters(period, "process", lockstep=False)
+    if extrapolation is not None:
+        params["extrapolation_time"] = extrapolation
     model = Par4Model.load()
     bus = BusClient(params)
     try:
@@ -349,37 +406,52 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1) -> dic
         ok, message = bus.enable()
         if not ok:
             raise RuntimeError(f"enable failed: {message}")
-        plan = _sinusoids(bus.commanded, seconds)
-        bus.sims.record_arms(True)
+        *plan, info = adept_plan(bus.commanded, seconds)
+        every = max(1, round(FELT_SPACING * 4000.0))  # the drives' loop runs at 4 kHz (sim_drive)
+        bus.sims.record_arms(True, every)
+        began = time.monotonic()
         code, message = bus.submit_trajectory(*plan)
         if code != 1:
             raise RuntimeError(f"trajectory rejected: {message}")
         start = bus.stats
-        twin = FloorTwin(period, seconds, PROBE_PRIORITY)
+        floor = FloorTwin(period, seconds, PROBE_PRIORITY) if twin else None
         time.sleep(seconds / 2)
         before = bus.stats
         stopped, resumed = stop_this_process(stall)
         after = bus.stats
         time.sleep(max(0.0, seconds / 2 - (resumed - stopped)))
+        # Whatever this process asks for costs the bus process time (a percentile over a minute of
+        # ticks, a minute of arm samples): only once the stream has played out.
+        while time.monotonic() < began + info["cycles_end"] + 0.2 + bus.player.stream_delay:
+            time.sleep(0.05)
         end = bus.stats
         lateness_p99 = bus.lateness_percentile(99, last=end.ticks - start.ticks)
         lateness_p50 = bus.lateness_percentile(50, last=end.ticks - start.ticks)
-        times, _, arms = bus.sims.arm_trace()
+        samples = bus.sims.arm_samples()
         bus.sims.record_arms(False)
         faults = bus.faults
+        extrapolated = bus.stats.extrapolated_periods - start.extrapolated_periods
         stalls = list(end.stalls)[len(start.stalls):]
     finally:
         bus.close()
-    t, positions = plan[0], plan[1]
-    keep = np.asarray(times) > times[0] + 0.6  # past the ramp from rest
-    planned = peak_tool_acceleration(model, t[t > 0.6], positions[t > 0.6])
-    felt = peak_tool_acceleration(model, np.asarray(times)[keep], np.asarray(arms)[keep])
+    # The same estimator on the plan itself (its own joint samples, re-evaluated on the felt spacing).
+    from ..drives.playback import JointTrajectory
+    joint_plan = JointTrajectory(*plan)
+    grid = np.arange(info["cycles_start"], info["cycles_end"], FELT_SPACING)
+    planned_est, planned_jerk_est, _ = tool_peaks_felt(model, grid, joint_plan.evaluate(grid)[0])
+    felt, felt_jerk, when = felt_on_drive_clock(model, samples, began + info["cycles_start"],
+                                                began + info["cycles_end"] + end.playback_delay)
     return {"ticks": end.ticks - start.ticks, "missed": end.missed_periods - start.missed_periods,
             "p99_ms": lateness_p99 * 1e3, "p50_ms": lateness_p50 * 1e3,
             "max_stall_ms": max(stalls, default=0.0) * 1e3, "stalls": len(stalls),
-            "delay_s": end.playback_delay - start.playback_delay, "faults": faults, "floor": twin.result(),
+            "delay_s": end.playback_delay - start.playback_delay, "faults": faults,
+            "floor": floor.result() if floor is not None else None,
             "stall_missed": after.missed_periods - before.missed_periods, "stall_s": resumed - stopped,
-            "stall_ticks": after.ticks - before.ticks, "accel_planned": planned, "accel_felt": felt}
+            "stall_ticks": after.ticks - before.ticks, "accel_planned": info["peaks"]["acceleration"],
+            "jerk_planned": info["peaks"]["jerk"], "accel_felt": felt, "jerk_felt": felt_jerk,
+            "accel_planned_estimated": planned_est, "jerk_planned_estimated": planned_jerk_est,
+            "accel_peak_at": when - began, "extrapolated": extrapolated, "cycles": info["count"],
+            "cycle_s": info["duration"], "limits": info["limits"]}
 
 
 def boot_time(runs: int = 5) -> list[float]:

@@ -42,7 +42,8 @@ MASTER_CALLS = frozenset({"open", "boot", "enable", "disable", "halt", "reset_fa
 MASTER_ATTRIBUTES = frozenset({"measurement", "mode", "faults", "commanded", "fault_log", "booted", "boot_error",
                                "bus_state", "homed", "calibrated", "events"})
 PLAYER_CALLS = frozenset({"continuing", "expected_at", "shift"})
-SIM_CALLS = frozenset({"inject_fault", "set_heartbeat", "freeze_tpdos", "record_arms", "arm_trace", "output_log"})
+SIM_CALLS = frozenset({"inject_fault", "set_heartbeat", "freeze_tpdos", "record_arms", "arm_trace", "output_log",
+                       "arm_samples", "extrapolated_periods"})
 # Served in a thread of their own: they wait for the drives (enable up to enable_timeout, homing ...).
 SLOW = frozenset({"open", "boot", "enable", "reset_fault", "home", "calibrate"})
 WATCHDOG_PERIOD = 0.05  # s between looks at the node's silence

@@ -161,12 +161,16 @@ def build(params: Mapping[str, Any], model: Par4Model, par4_params=None, simulat
             raise ConfigError(f"sim.lockstep: expected true or false, got {lockstep!r}")
         for drive in sims.drives.values():
             drive.lockstep = lockstep
+            # Off lock-step the simulated drives extrapolate as configured (a real drive: its manual).
+            drive.extrapolation_time = 0.0 if lockstep else config.extrapolation_time
     setups = drive_setups(drives, config.node_ids, base_dir=str(config_path("")))
     _, torque_limits, _, _ = dynamics_defaults(par4_params)
     gripper = GripperOutputConfig.from_parameters(params.get("gripper_output"))
     master = DriveMaster(config, scaling, model, torque_model=feedforward_model(config, motors), setups=setups,
                          torque_limits=[m.torque_limit for m in motors] if simulate else torque_limits,
                          gripper=gripper)
+    if sims is not None and lockstep:
+        master.extrapolation_periods = 0  # lock-step drives pause with this process: the stream pauses too
     master.calibration_pose = calibration_pose(drives, model)
     master.calibrated = offsets is not None
     if config.feedforward == "full":

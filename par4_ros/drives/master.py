@@ -116,6 +116,10 @@ class BridgeConfig:
     homing_timeout: float = 30.0      # s per homing run
     calibration_file: str = ""        # params file the `calibrate` service writes (zero offsets)
     trace_file: str = ""              # CAN trace of the whole bus: .log (candump), .asc or .blf; "" = none
+    # s the drives bridge missed SYNC periods by continuing the last targets' motion (CSP extrapolation):
+    # the stream then follows the bus clock through up to that many missed periods; 0 = the drives hold,
+    # the stream pauses (and with lock-step simulated drives it always pauses: factory.build).
+    extrapolation_time: float = 0.0
 
     # (lo, hi) ranges, also used for the ROS parameter descriptors.
     RANGES = {
@@ -127,6 +131,7 @@ class BridgeConfig:
         "master_node_id": (1, 127), "master_heartbeat_period": (0.0, 1.0), "master_heartbeat_timeout": (0.002, 10.0),
         "rpdo_timeout": (0.0, 10.0), "abort_connection_option": (0, 3), "quick_stop_option": (0, 8),
         "drive_limit_margin": (0.0, 0.5), "mode_switch_timeout": (0.01, 10.0), "homing_timeout": (0.1, 600.0),
+        "extrapolation_time": (0.0, 0.1),
     }
 
     @classmethod
@@ -268,6 +273,10 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, SupervisionMixin):
         self._set_all = frozenset((k, pdo) for k in range(n) for pdo in (0, 1))
         self._set_tick, self._set_time, self._set_missing, self._set_values = -1, math.nan, set(), None
         self._stall_spans: collections.deque = collections.deque(maxlen=256)  # (start, end) master clock
+        # Missed periods the drives bridge by extrapolation (streaming._sync_loop); 0: the stream pauses.
+        self.extrapolation_periods = int(config.extrapolation_time / config.sync_period + 1e-9)
+        self._step_periods = 1  # periods the next setpoint's step limit spans (more after bridged periods)
+        self._gap_tick = -1     # the first SYNC after bridged missed periods (streaming._missed)
         self._last_sent_counts: Optional[np.ndarray] = None
         self._playing: Optional[JointTrajectory] = None
         self._enabled_all = False

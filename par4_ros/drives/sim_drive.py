@@ -8,9 +8,15 @@ heartbeat thread), so that four drives cost two Python threads. Each drive has:
 - the CiA 402 state machine (par4_ros.drives.cia402) in cyclic synchronous position mode;
 - a motor and arm model per joint: inertia (the dynamics core's actuator inertia), arm gravity, viscous
   friction, a torque limit, and a PD position loop with torque feed-forward at an internal rate of
-  4 kHz. The reference moves at each segment's planned speed (latched target minus the previous one,
+  4 kHz (in lock-step one period per SYNC; otherwise on the drive's own clock, fixed steps up to each
+  SYNC). The reference moves at each segment's planned speed (latched target minus the previous one,
   over the interpolation period), correcting its offset from the previous target over two periods, so
-  SYNC jitter does not jerk it; a late SYNC is bridged for at most half a period, then the drive holds. When the torque limit is hit the arm lags and then overshoots.
+  SYNC jitter does not jerk it. A missed SYNC (extrapolation_time > 0, off lock-step): the reference
+  goes on with the last targets' velocity and acceleration (to rest at most, never reversing) for up to
+  extrapolation_time, then ramps down on the quick stop deceleration; the next target is taken as the
+  continuation of that extrapolation (SYNC slots counted on the drive's clock). extrapolation_time 0:
+  a late SYNC is bridged for at most half a period, then the drive holds. When the torque limit is hit
+  the arm lags and then overshoots.
 - fault injection: drive fault with EMCY, heartbeat stop, frozen TPDOs.
 Positions are in counts etc. on the bus, exactly like a real drive; units.JointScaling converts.
 """
@@ -42,7 +48,11 @@ SYNC_COB_ID = 0x080
 INTERNAL_RATE_HZ = 4000.0
 HEARTBEAT_WAKE = 0.01  # s: the longest the heartbeat thread sleeps
 MAX_CATCH_UP_S = 0.1  # longest gap the model integrates at once (a stalled master)
-JITTER_TOLERANCE = 0.5  # periods a segment is extrapolated when the next SYNC is late
+JITTER_TOLERANCE = 0.5  # periods a segment is extrapolated when the next SYNC is late (no extrapolation)
+SLOT_LOCK = 0.05  # fraction of a SYNC's offset from its slot the drive's slot grid moves by (extrapolation)
+# A SYNC up to this fraction of a period before a slot of the drive's grid is that slot's; one later, up
+# to a period late, is the slot before's: the master counts a SYNC as missed only a whole period late.
+SLOT_EARLY = 0.1
 
 ABORT_CANNOT_MAP = 0x06040041
 ABORT_PDO_TOO_LONG = 0x06040042
@@ -198,6 +208,11 @@ class SimulatedDrive:
         # stall of this Python process pauses robot and trajectory together instead of letting the arm
         # run on against a held target; off: the physics follows the wall clock between SYNCs.
         self.lockstep = False
+        # s a missed SYNC (or lost RPDO) is bridged by continuing the last targets' motion (their velocity
+        # and acceleration) before the drive ramps down on its quick stop deceleration; 0: bridged for
+        # half a period, then the drive holds (see _integrate). Never used in lock-step (no SYNC is missed
+        # there: a stall pauses the robot).
+        self.extrapolation_time = 0.0
         self.scaling = scaling  # one joint
         self.motor = motor
         self.rated_torque = float(scaling.rated_torque[0])
@@ -239,8 +254,18 @@ class SimulatedDrive:
         self.segment_end = self.q         # ... to the target latched at the last SYNC
         self.segment_elapsed = 0.0
         self.segment_velocity = 0.0
+        self.planned_velocity = 0.0       # the targets' own speed (segment_velocity without the correction)
+        self.segment_acceleration = 0.0   # the targets' change of speed, for extrapolation
+        self.extrapolated_periods = 0     # SYNC periods bridged by extrapolation so far
         self.quick_stop_velocity = 0.0
         self.last_sync_time: float | None = None
+        # Off lock-step, the drive's loop runs on its own clock: fixed steps of 1 / INTERNAL_RATE_HZ up to
+        # each SYNC (the remainder carries over). physics_time is where that clock stands.
+        self.physics_time: float | None = None
+        self.slot_time: float | None = None  # drive clock at the start of the current segment's slot
+        self.samples = None  # (times, q) of every sample_every-th loop step while recording, else None
+        self.sample_every = 1
+        self.sample_count = 0
         self.next_heartbeat = 0.0
         self.rpdo_count = 0
         self.sync_count = 0
@@ -426,7 +451,8 @@ class SimulatedDrive:
         if self.state == State.OPERATION_ENABLED and previous_state != State.OPERATION_ENABLED:
             # Enabling: hold where the arm is, whatever target was sent while disabled.
             self.reference = self.segment_start = self.segment_end = self.q
-            self.segment_velocity = 0.0
+            self.segment_velocity = self.planned_velocity = self.segment_acceleration = 0.0
+            self.slot_time = None
             self.pending_target = None
         if self.state == State.QUICK_STOP_ACTIVE and previous_state != State.QUICK_STOP_ACTIVE:
             self.quick_stop_velocity = self.qd
@@ -443,7 +469,7 @@ class SimulatedDrive:
         send(0x80 + self.node_id, emcy.encode(code, self.error_register))
 
     def _brake(self) -> None:
-        self.segment_velocity = 0.0
+        self.segment_velocity = self.planned_velocity = self.segment_acceleration = 0.0
         self.qd = 0.0
         self.torque = 0.0
         self.reference = self.segment_start = self.segment_end = self.q
@@ -473,13 +499,18 @@ class SimulatedDrive:
             self.last_sync_time = now
             return
         period = self.interpolation_period
-        if self.lockstep or self.last_sync_time is None:
-            dt = period  # the plant advances one period per SYNC, stalls of this process included
+        if self.lockstep:
+            self._integrate(period, period)  # the plant advances one period per SYNC, stalls of this process included
         else:
-            dt = min(max(now - self.last_sync_time, 0.0), MAX_CATCH_UP_S)
+            # The drive's own clock: whole loop steps up to now (at most MAX_CATCH_UP_S at once).
+            h = 1.0 / INTERNAL_RATE_HZ
+            if self.physics_time is None or now - self.physics_time > MAX_CATCH_UP_S:
+                self.physics_time = now - (period if self.physics_time is None else MAX_CATCH_UP_S)
+            steps = max(0, int((now - self.physics_time) * INTERNAL_RATE_HZ + 1e-6))  # (a SYNC on a step: that step)
+            self._integrate(steps * h, period, steps)
+            self.physics_time += steps * h
         self.last_sync_time = now
         self.sync_count += 1
-        self._integrate(dt, period)
         # Latch the newest target: it is reached linearly over the next interpolation period.
         # Synchronous RPDO (transmission type 1): its values take effect at this SYNC.
         self.torque_offset = self.pending_torque_offset if self.state == State.OPERATION_ENABLED else 0
@@ -487,10 +518,14 @@ class SimulatedDrive:
             previous_target = self.segment_end
             self.segment_start = self.reference
             self.segment_end = self._direction * (self.pending_target - self._zero) / self._counts_per_rad
-            self.segment_elapsed = 0.0
-            # The planned speed of this segment, plus a gentle correction of where the reference
-            # stands (a jittered SYNC leaves it off the previous target), spread over two periods.
-            self.segment_velocity = ((self.segment_end - previous_target) + 0.5 * (previous_target - self.reference)) / period
+            window = 0.0 if self.lockstep else self.extrapolation_time
+            if window <= 0:
+                # The planned speed of this segment, plus a gentle correction of where the reference
+                # stands (a jittered SYNC leaves it off the previous target), spread over two periods.
+                self.segment_velocity = ((self.segment_end - previous_target) + 0.5 * (previous_target - self.reference)) / period
+                self.segment_elapsed = 0.0
+            else:
+                self._latch_extrapolating(previous_target, period, window)
         self.pending_target = None
         if self.pending_outputs is not None:
             self._set_outputs(self.pending_outputs, now)
@@ -503,13 +538,53 @@ class SimulatedDrive:
             for layout in self.tpdo_layouts:
                 send(layout.cob_id, layout.codec.pack(*[values[index] for index, _ in layout.entries]))
 
-    def _integrate(self, dt: float, period: float) -> None:
+    def _latch_extrapolating(self, previous_target: float, period: float, window: float) -> None:
+        """A new target latched by a drive that extrapolates: the SYNC slots since the last target (on the
+        drive's clock: a SYNC less than a period late is its slot's, see SLOT_EARLY) tell where the target
+        sequence stood by now had it gone on as extrapolated; the new segment runs from there, so a
+        master whose stream follows the bus clock through missed periods (its next target is where the
+        drive already is) meets no jump, and neither does one that resends the last target.
+
+        The segments run on the drive's own slot grid (its control cycle, locked to SYNC by a slow PLL),
+        not from each SYNC's arrival: a SYNC a little late moves the grid by only SLOT_LOCK of its
+        lateness, as in a drive synchronised to SYNC."""
+        slots = max(1, int(self.segment_elapsed / period + SLOT_EARLY))
+        if self.slot_time is None:
+            self.slot_time, slots = self.physics_time, 1
+        else:
+            slot = self.slot_time + slots * period
+            self.slot_time = slot + SLOT_LOCK * (self.physics_time - slot)
+        self.segment_elapsed = self.physics_time - self.slot_time
+        v0, a0 = self.planned_velocity, self.segment_acceleration
+        expected, v_now = previous_target, v0
+        if slots > 1:
+            self.extrapolated_periods += slots - 1
+            tau = min((slots - 1) * period, window)
+            # The extrapolated speed (see _integrate) is v0 + a0 (tau + period / 2): segment speeds are
+            # the plan's half a period back. Where it reaches rest, the extrapolation stops.
+            v_now = v0 + a0 * tau
+            if (v0 + a0 * (tau + 0.5 * period)) * v0 < 0:
+                tau = max(-v0 / a0 - 0.5 * period, 0.0)
+                v_now = 0.0
+            expected = previous_target + (v0 + 0.5 * a0 * period) * tau + 0.5 * a0 * tau * tau
+        planned = (self.segment_end - expected) / period
+        # (the correction: against where the reference should be by now on the new segment)
+        self.segment_velocity = planned + 0.5 * (expected + planned * self.segment_elapsed - self.reference) / period
+        self.segment_acceleration = (planned - v_now) / period
+        self.planned_velocity = planned
+
+    def _integrate(self, dt: float, period: float, steps: int | None = None) -> None:
+        """dt of physics: `steps` loop steps of 1 / INTERNAL_RATE_HZ (the drive's own clock), or in
+        lock-step dt split into whole steps."""
         if self.state not in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
             self._brake()
             return
         m = self.motor
-        steps = max(1, round(dt * INTERNAL_RATE_HZ))
-        h = dt / steps
+        if steps is None:
+            steps = max(1, round(dt * INTERNAL_RATE_HZ))
+            h = dt / steps
+        else:
+            h = 1.0 / INTERNAL_RATE_HZ
         kp, kd, inertia, limit = m.stiffness, m.damping_gain, m.inertia, m.torque_limit
         gravity, friction = m.gravity_torque, m.viscous_friction
         feedforward = self._direction * self.torque_offset * self._torque_scale / 1000.0
@@ -518,8 +593,18 @@ class SimulatedDrive:
         q, qd, torque, reference = self.q, self.qd, self.torque, self.reference
         quick_stop = self.state == State.QUICK_STOP_ACTIVE
         elapsed, segment_velocity, v = self.segment_elapsed, self.segment_velocity, self.quick_stop_velocity
-        horizon = period * (1.0 + JITTER_TOLERANCE)
+        window = 0.0 if self.lockstep else self.extrapolation_time
+        horizon = period * (1.0 + JITTER_TOLERANCE) if window <= 0 else period
+        planned, acceleration = self.planned_velocity, self.segment_acceleration
+        # Extrapolated: planned + acceleration (elapsed - period / 2) (segment speeds are the targets' half
+        # a period back); v_end its speed at the end of the extrapolation.
+        v_end = planned + acceleration * (window + 0.5 * period)
+        if v_end * planned < 0:
+            v_end = 0.0
         cos = math.cos
+        samples = self.samples
+        t = self.physics_time if self.physics_time is not None else 0.0
+        every, count = self.sample_every, self.sample_count
         for _ in range(steps):
             if quick_stop:
                 # The drive's own stop ramp; the master's targets are ignored.
@@ -527,10 +612,22 @@ class SimulatedDrive:
                 velocity_reference, ff, step = v, 0.0, (v - dv / 2) * h
                 v -= dv
             else:
-                # The segment's speed; a SYNC that comes late (jitter) is bridged by going on for up
-                # to half a period, after which the drive holds.
+                # The segment's speed; a SYNC that comes late: extrapolated (see the module docstring),
+                # or without extrapolation bridged for up to half a period, after which the drive holds.
                 elapsed += h
-                velocity_reference = segment_velocity if elapsed <= horizon else 0.0
+                if elapsed <= horizon:
+                    velocity_reference = segment_velocity
+                elif window <= 0:
+                    velocity_reference = 0.0  # no extrapolation: the drive holds
+                elif elapsed <= period + window:
+                    # Missed SYNC: the last targets' motion goes on (constant acceleration), up to rest.
+                    velocity_reference = planned + acceleration * (elapsed - 0.5 * period)
+                    if velocity_reference * planned < 0:
+                        velocity_reference = 0.0
+                else:
+                    # Beyond the extrapolation: down to rest on the quick stop deceleration, never a hold.
+                    slowed = max(abs(v_end) - deceleration * (elapsed - period - window), 0.0)
+                    velocity_reference = math.copysign(slowed, v_end)
                 ff, step = feedforward, velocity_reference * h
             # Controller and plant at the same instant, then both advance by h.
             torque = kp * (reference - q) + kd * (velocity_reference - qd) + ff
@@ -539,6 +636,14 @@ class SimulatedDrive:
             q += (qd + 0.5 * qdd * h) * h
             qd += qdd * h
             reference += step
+            if samples is not None:
+                t += h
+                count += 1
+                if count >= every:
+                    count = 0
+                    samples[0].append(t)
+                    samples[1].append(q)
+        self.sample_count = count
         self.q, self.qd, self.torque, self.reference = q, qd, torque, reference
         self.quick_stop_velocity = v
         if not quick_stop:
@@ -643,9 +748,35 @@ class SimulatedDriveSet:
         with drive.lock:
             return list(drive.output_log)
 
-    def record_arms(self, on: bool = True) -> None:
-        """Start (afresh) or stop recording the arms at each SYNC; see arm_trace."""
+    def record_arms(self, on: bool = True, every: int = 1) -> None:
+        """Start (afresh) or stop recording the arms at each SYNC (arm_trace) and, off lock-step, at every
+        `every`-th step of each drive's own loop clock (arm_samples)."""
+        from array import array
+
         self._arm_trace = [] if on else None
+        for drive in self.drives.values():
+            with drive.lock:
+                drive.samples = (array("d"), array("d")) if on else None
+                drive.sample_every, drive.sample_count = max(1, int(every)), 0
+
+    def arm_samples(self) -> list[tuple[Sequence[float], Sequence[float]]]:
+        """Per drive (node id order): (times, arm angles rad) at every step of its loop since record_arms,
+        on its own clock (monotonic; steps of 1 / INTERNAL_RATE_HZ, off lock-step only): the arm as it
+        moved, not as the SYNCs happened to sample it. Copies of arrays (a memory copy: no list of a
+        minute of floats built while the SYNC thread waits for the interpreter)."""
+        from array import array
+
+        out = []
+        for node_id in sorted(self.drives):
+            drive = self.drives[node_id]
+            with drive.lock:
+                times, q = drive.samples if drive.samples is not None else ((), ())
+                out.append((array("d", times), array("d", q)))
+        return out
+
+    def extrapolated_periods(self) -> dict[int, int]:
+        """Per node id: SYNC periods the drive bridged by extrapolation so far."""
+        return {node_id: drive.extrapolated_periods for node_id, drive in self.drives.items()}
 
     def arm_trace(self) -> tuple[list[float], list[tuple[int, ...]], list[tuple[float, ...]]]:
         """(SYNC times (monotonic), position counts answered per drive, arm angles rad) since record_arms."""

@@ -75,6 +75,7 @@ class LoopStats:
     trajectories_late: int = 0
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=10_000))
     playback_delay: float = 0.0  # s the trajectory clock was paused for missed periods
+    extrapolated_periods: int = 0  # missed periods the drives bridged (the stream followed the bus clock)
     stalls: collections.deque = field(default_factory=lambda: collections.deque(maxlen=10_000))  # s late, >= 1 period
 
 

@@ -198,24 +198,72 @@ class StreamingMixin:
                 skipped = int(late // period)
                 with self.lock:
                     self._stall_spans.append((deadline, now))
-                    # The trajectory clock pauses for the missed periods: the drives get the planned
-                    # setpoint sequence, late, instead of a catch-up jump. Under the lock, so a
-                    # trajectory being submitted joins the stream on the same (shifted) clock.
-                    self.player.shift(skipped * period)
                     self.stats.stalls.append(late)
+                    bridged = self._missed(skipped, deadline)
                 self.stats.missed_periods += skipped
                 k += skipped
                 late -= skipped * period
-                self.stats.playback_delay += skipped * period
+            else:
+                bridged = False
             # Under the lock: snapshot() and stats() copy these deques from other threads (iterating a
             # deque that another thread appends to raises "deque mutated during iteration").
             with self.lock:
                 self.stats.lateness.append(late)
             try:
+                if bridged:
+                    # The RPDOs waiting in the drives were sent for the first missed SYNC: fresh ones for
+                    # this SYNC first (a synchronous RPDO takes the last value received before it).
+                    self._send_catch_up(start + (k + 1) * period)
                 self._tick_once(start + (k + 2) * period, scheduled=start + k * period)
             except Exception as error:  # never let the loop die: stop the drives instead
                 self.fault(f"internal error in the SYNC loop: {error!r}")
             k += 1
+
+    def _missed(self, skipped: int, deadline: float) -> None:
+        """What `skipped` missed SYNC periods from `deadline` on do to the stream (caller holds the lock).
+
+        Drives that extrapolate (extrapolation_periods > 0) went on with the last targets' motion: the
+        stream follows the bus clock, so the next target is where they already are, and its step limit
+        spans the missed periods too. A stall longer than their extrapolation while moving: they are
+        ramping down on their own, the stream cannot be joined again, quick stop. Drives that hold (or
+        lock-step simulated drives, paused with this process) and every stall while no trajectory plays:
+        the trajectory clock pauses for the missed periods, the drives get the planned setpoint sequence
+        late instead of a catch-up jump; under the lock, so a trajectory being submitted joins the
+        stream on the same (shifted) clock. True if the drives bridged the periods (see _send_catch_up)."""
+        period = self.config.sync_period
+        moving = self.mode == Mode.ENABLED and self.player.continuing(deadline)
+        if self.extrapolation_periods > 0 and moving:
+            if skipped <= self.extrapolation_periods:
+                self.stats.extrapolated_periods += skipped
+                self._step_periods = 1 + skipped
+                # The first TPDOs after the gap answer a target the drives have long passed (the one sent
+                # for the first missed SYNC): no following-error sample of them.
+                self._gap_tick = self._tick + 1
+                return True
+            self._latch(f"SYNC stalled {1e3 * (skipped + 1) * period:.1f} ms mid-motion, beyond the drives' "
+                        f"extrapolation ({self.config.extrapolation_time * 1e3:.0f} ms): quick stop")
+            return False
+        self.player.shift(skipped * period)
+        self.stats.playback_delay += skipped * period
+        return False
+
+    def _send_catch_up(self, evaluation_time: float) -> None:
+        """After periods the drives bridged: the targets for the SYNC about to go out (evaluation_time: when
+        the drives reach them), through the same limits as every target, before that SYNC."""
+        with self.lock:
+            if self.mode != Mode.ENABLED or not self._enabled_all:
+                return
+            controlwords, targets, torques, _ = self._setpoints(evaluation_time)
+        counts = self.scaling.position_to_counts(targets)
+        permille = self.scaling.torque_to_permille(torques) if torques is not None else np.zeros(len(self.drives), int)
+        for drive, controlword, count, torque in zip(self.drives, controlwords.tolist(), counts.tolist(),
+                                                     permille.tolist()):
+            try:
+                self._send(0x200 + drive.node_id, RPDO_FORMAT.pack(controlword, count, torque))
+            except (can.CanError, struct.error) as error:
+                self.stats.send_failures += 1
+                self.fault(f"RPDO send failed: {error}")
+                return
 
     def _tick_once(self, evaluation_time: float, scheduled: float | None = None) -> None:
         """One SYNC period: SYNC, safety, setpoints, RPDOs. evaluation_time: when the drives reach the
@@ -378,7 +426,10 @@ class StreamingMixin:
         # (this runs every SYNC period).
         limited = np.minimum(np.maximum(q, limits.position_min), limits.position_max)
         if np.isfinite(previous).all():
-            step = self.config.max_step_per_period
+            # After periods the drives bridged by extrapolation, the step spans them all (the drives went
+            # on meanwhile); otherwise one period's.
+            step = self.config.max_step_per_period * self._step_periods
+            self._step_periods = 1
             limited = np.minimum(np.maximum(limited, previous - step), previous + step)
         # Counts must fit int32 (they do for any sane scaling; never send a wrapped value).
         counts = self.scaling.position_to_counts(limited)
@@ -404,6 +455,8 @@ class StreamingMixin:
             drive.following_error = float(reference[k] - actual[k])
             if drive.tpdo_tick == self._following_sample[k]:
                 continue  # no new TPDO from this drive: the same sample must not count twice
+            if drive.tpdo_tick == self._gap_tick:
+                continue  # it answers a target from before bridged missed periods (_missed)
             self._following_sample[k] = drive.tpdo_tick
             exceeded = abs(drive.following_error) > self.config.following_error_limit
             self._following_over[k] = self._following_over[k] + 1 if exceeded else 0

@@ -57,7 +57,7 @@ STATIC = ("simulate", "interface", "channel", "bitrate", "node_ids", "sync_perio
           "diagnostics_rate", "joint_names", "base_frame", "tool_frame", "nmt_broadcast", "master_node_id",
           "master_heartbeat_period", "master_heartbeat_timeout", "rpdo_timeout", "abort_connection_option",
           "quick_stop_option", "drive_limits", "drive_limit_margin", "mode_switch_timeout", "trace_file",
-          "calibration_file", "command_sources", "node_timeout")
+          "calibration_file", "command_sources", "node_timeout", "extrapolation_time")
 # callers.*: who may call enable / reset_fault is no parameter any caller could change at run time.
 STATIC_PREFIXES = ("drives.", "sim.", "geometry.", "dynamics.", "callers.", "gripper_output.")
 # Services that power or move the robot or clear its faults: callers.<name> says who may call them.
@@ -89,6 +89,8 @@ DESCRIPTIONS = {
     "following_error_periods": "TPDO samples in a row above following_error_limit before a quick stop",
     "enable_timeout": "s for the drives to reach OPERATION_ENABLED after `enable`",
     "quick_stop_deceleration": "rad/s^2 at the arm, written to the drives (0x6085)",
+    "extrapolation_time": "s the drives bridge missed SYNC periods by continuing the last targets' motion; the "
+                          "stream then follows the bus clock (0 = the drives hold, the stream pauses)",
     "drives.encoder_resolution": "counts per motor revolution, 4 integers > 0 (joint_0..joint_3)",
     "drives.gear_ratio": "motor revolutions per arm revolution, 4 values > 0",
     "drives.direction": "+1 or -1 per joint: sign of motor counts for positive joint angles",
