@@ -81,7 +81,7 @@ MISSED_RUNS = {"one period": range(300, 301), "three periods": range(300, 303),
                "six periods (12 ms, the longest stall the bench saw)": range(300, 306)}
 
 
-def test_the_baseline_is_the_plan_felt_through_linear_interpolation():
+def test_the_baseline_is_the_plan_felt_through_the_drives_interpolation():
     assert 44.0 < BASELINE < 1.15 * 44.5, BASELINE
 
 
@@ -105,12 +105,12 @@ def test_the_hold_of_a_drive_that_does_not_extrapolate_is_what_the_bound_catches
 
 def test_sync_jitter_moves_the_drives_slot_grid_only_slowly():
     """SYNCs late by up to 0.3 ms at random: the drive's segments stay on its own slot grid (a drive
-    synchronised to SYNC), the arm feels little more than without jitter (latching each segment at the
+    synchronised to SYNC), the arm feels little more than without jitter (starting each segment at the
     SYNC's arrival, as without extrapolation, it felt about three times the plan)."""
     rng = np.random.default_rng(3)
     jitter = {k: float(rng.uniform(0.0, 0.0003)) for k in range(1, 501)}
     felt = felt_acceleration(*stream(enabled_drive(0.02), sinusoid, 1.0, jitter=jitter))
-    assert felt <= 1.2 * BASELINE, (felt, BASELINE)
+    assert felt <= 1.1 * BASELINE, (felt, BASELINE)
     held = felt_acceleration(*stream(enabled_drive(0.0), sinusoid, 1.0, jitter=jitter))
     assert held > 2 * BASELINE, held
 
@@ -238,5 +238,5 @@ def test_a_sync_late_by_most_of_a_period_is_still_its_own_slot():
     for late in (0.0012, 0.0017):
         drive = enabled_drive(0.02)
         felt = felt_acceleration(*stream(drive, sinusoid, 1.0, jitter={300: late, 600: late}))
-        assert felt <= 1.2 * BASELINE, (late, felt, BASELINE)
+        assert felt <= 1.1 * BASELINE, (late, felt, BASELINE)
         assert drive.extrapolated_periods == 0

@@ -1,14 +1,17 @@
 """CAN bridge timing: streaming four simulated drives at 500 Hz and 1 kHz, and trajectory latency.
 
-Each stream: boot, enable, one continuous trajectory (small sinusoids on all four joints) played for
-PAR4_BENCH_CAN_SECONDS (default 60 s) in the bus process (issue 14: master and simulated drives in a
-process of their own, this process in the ROS node's part, stopped for 100 ms halfway), beside a C twin
-of the SYNC schedule (the machine's floor); then the same in one process (the layout before issue 14)
-for reference. Lateness is how late each served SYNC tick
-went out after its deadline; a tick more than a period late counts the skipped periods as missed (the
-drives hold their last target; the trajectory clock pauses for the missed time, so the drives get the
-planned setpoints late, never a jump). Latency: JointTrajectory published -> its first RPDO on the
-bus, through the real node and DDS (arrival in the node's callback -> first RPDO as well).
+Each stream: boot, enable, one continuous trajectory played for PAR4_BENCH_CAN_SECONDS (default 60 s)
+in the bus process (issue 14: master and simulated drives in a process of their own, this process in
+the ROS node's part, stopped for 100 ms halfway), beside a C twin of the SYNC schedule (the machine's
+floor); then the same in one process (the layout before issue 14, small sinusoids, lock-step drives)
+for reference. The bus-process streams play Adept cycles as par4_sim plans them (adept_plan), to
+simulated drives with physics on the wall clock, and the arms are sampled on the drives' own clocks:
+the can_wallclock_* figures are what the arms felt against the plan, once with the drives
+extrapolating missed periods (can.yaml extrapolation_time, the stream following the bus clock) and
+once, side by side, with drives that hold (the stream pausing: the behaviour before). Lateness is how
+late each served SYNC tick went out after its deadline; a tick more than a period late counts the
+skipped periods as missed. Latency: JointTrajectory published -> its first RPDO on the bus, through
+the real node and DDS (arrival in the node's callback -> first RPDO as well).
 
 Machine figures first (machine_stall_*): a probe in a process of its own (C if gcc is there, else
 Python with gc off), SCHED_FIFO if permitted, spins on the monotonic clock and records the longest
@@ -549,6 +552,40 @@ def _floor_text(floor: dict | None) -> str:
     return "n/a (no C compiler)" if floor is None else f"{floor['missed']} missed, p99 {floor['p99_ms']:.3f} ms"
 
 
+def wallclock_figures(result: dict, held: dict, seconds: float) -> list[Figure]:
+    """can_wallclock_peak_accel_ratio (and _jerk_ratio, _held_accel_ratio): what the arms felt."""
+    def ratio(r, key):
+        return r[f"{key}_felt"] / r[f"{key}_planned"] if r[f"{key}_planned"] > 0 else math.nan
+
+    limits = result["limits"]
+    how = (f"{result['cycles']} Adept cycles of {result['cycle_s']:.3f} s ({seconds:.0f} s; trajectory.yaml's "
+           f"cycle and limits v {limits.max_speed:g} m/s, a {limits.max_acceleration:g} m/s^2, j {limits.max_jerk:g} "
+           f"m/s^3, planned and checked by the trajectory core as par4_sim runs them) streamed at 500 Hz by the bus "
+           f"process to the simulated drives with physics on the wall clock (sim.lockstep false), the node's process "
+           f"stopped 100 ms mid-stream; the arm angles sampled every {FELT_SPACING * 1e3:g} ms of each drive's own "
+           f"loop clock (not at SYNC times), FK, second (third) differences")
+    return [
+        Figure("can_wallclock_peak_accel_ratio", ratio(result, "accel"), "",
+               f"goal <= 1.1; peak tool acceleration felt {result['accel_felt']:.1f} m/s^2 (at "
+               f"{result['accel_peak_at']:.2f} s) over the plan's {result['accel_planned']:.1f} m/s^2; {how}. "
+               f"The drives extrapolate missed periods ({result['extrapolated']} bridged), the stream follows the bus "
+               f"clock; {result['missed']} missed periods, longest stall {result['max_stall_ms']:.1f} ms; faults: "
+               f"{'; '.join(result['faults']) or 'none'}. The estimator on the plan's own joint samples gives "
+               f"{result['accel_planned_estimated']:.1f} m/s^2 (its bias). Side by side, drives that hold (the "
+               f"stream pausing, as before): {held['accel_felt']:.1f} m/s^2, ratio {ratio(held, 'accel'):.2f}, "
+               f"{held['missed']} missed periods, longest stall {held['max_stall_ms']:.1f} ms"),
+        Figure("can_wallclock_peak_jerk_ratio", ratio(result, "jerk"), "",
+               f"peak tool jerk felt {result['jerk_felt']:.0f} m/s^3 over the plan's {result['jerk_planned']:.0f} "
+               f"m/s^3, same run; the drives' linear interpolation between 2 ms setpoints steps the speed reference "
+               f"each period, so the felt jerk exceeds the plan's even without a miss (the estimator on the plan's "
+               f"samples: {result['jerk_planned_estimated']:.0f} m/s^3); drives that hold: "
+               f"{held['jerk_felt']:.0f} m/s^3, ratio {ratio(held, 'jerk'):.2f}"),
+        Figure("can_wallclock_held_peak_accel_ratio", ratio(held, "accel"), "",
+               "the same figure for drives that hold on a missed period (extrapolation_time 0, the stream pausing "
+               "for missed periods: the behaviour before), run right after the other: the reference"),
+    ]
+
+
 def run() -> list[Figure]:
     seconds = _seconds()
     # Before the streams, alone: the probe spins a core at real-time priority.
@@ -557,10 +594,11 @@ def run() -> list[Figure]:
         result = bus_process_stream(period, seconds)
         reference = stream(period, seconds)
         floor = result["floor"]
-        note = (f"{seconds:.0f} s in the bus process (SCHED_FIFO {PROBE_PRIORITY} where permitted), 4 simulated "
-                f"drives, physics on the wall clock, {result['ticks']} ticks; p50 {result['p50_ms']:.3f} ms, "
-                f"{result['stalls']} stalls (max {result['max_stall_ms']:.1f} ms), trajectory delayed "
-                f"{result['delay_s'] * 1e3:.0f} ms by missed periods; faults: {'; '.join(result['faults']) or 'none'}. "
+        note = (f"{seconds:.0f} s of Adept cycles in the bus process (SCHED_FIFO {PROBE_PRIORITY} where permitted), "
+                f"4 simulated drives, physics on the wall clock, {result['ticks']} ticks; p50 {result['p50_ms']:.3f} ms, "
+                f"{result['stalls']} stalls (max {result['max_stall_ms']:.1f} ms), {result['extrapolated']} missed "
+                f"periods bridged by the drives' extrapolation, trajectory delayed {result['delay_s'] * 1e3:.0f} ms "
+                f"by missed periods; faults: {'; '.join(result['faults']) or 'none'}. "
                 f"Before (master and drives in one process with the caller, as in the node until issue 14): "
                 f"{reference['missed']} missed, p99 {reference['p99_ms']:.3f} ms")
         figures.append(Figure(f"can_{label}_p99_late_ms", result["p99_ms"], "ms",
@@ -582,13 +620,10 @@ def run() -> list[Figure]:
                                   f"goal 0; missed by the bus while the node's process was stopped (SIGSTOP) for "
                                   f"{result['stall_s'] * 1e3:.0f} ms mid-stream, {result['stall_ticks']} SYNCs sent "
                                   f"meanwhile (from the stats read just before and just after)"))
-            ratio = result["accel_felt"] / result["accel_planned"] if result["accel_planned"] > 0 else math.nan
-            figures.append(Figure("can_wallclock_peak_accel_ratio", ratio, "",
-                                  f"goal <= 1.1; peak tool acceleration of the simulated arms (physics on the wall "
-                                  f"clock, sim.lockstep false; FK of the arm angles at each SYNC) "
-                                  f"{result['accel_felt']:.2f} m/s^2 over the plan's {result['accel_planned']:.2f} "
-                                  f"m/s^2 (the bench's sinusoid stream, not Adept cycles), {seconds:.0f} s, "
-                                  f"including the node's stall"))
+            # Side by side: the same stream to drives that hold on a missed period (the stream pausing), as
+            # before the extrapolation.
+            held = bus_process_stream(period, seconds, extrapolation=0.0, twin=False)
+            figures.extend(wallclock_figures(result, held, seconds))
     boots = boot_time()
     figures.append(Figure("can_boot_s", float(np.median(boots)), "s",
                           f"median of {len(boots)} boots: NMT reset communication -> 4 drives configured (about 50 "

@@ -11,12 +11,14 @@ heartbeat thread), so that four drives cost two Python threads. Each drive has:
   4 kHz (in lock-step one period per SYNC; otherwise on the drive's own clock, fixed steps up to each
   SYNC). The reference moves at each segment's planned speed (latched target minus the previous one,
   over the interpolation period), correcting its offset from the previous target over two periods, so
-  SYNC jitter does not jerk it. A missed SYNC (extrapolation_time > 0, off lock-step): the reference
-  goes on with the last targets' velocity and acceleration (to rest at most, never reversing) for up to
-  extrapolation_time, then ramps down on the quick stop deceleration; the next target is taken as the
-  continuation of that extrapolation (SYNC slots counted on the drive's clock). extrapolation_time 0:
-  a late SYNC is bridged for at most half a period, then the drive holds. When the torque limit is hit
-  the arm lags and then overshoots.
+  SYNC jitter does not jerk it. With extrapolation_time > 0 (off lock-step) the speed reference is
+  second order (the targets' speed plus their change of speed, continuous from segment to segment, on
+  the drive's own slot grid) and a missed SYNC is bridged: the reference goes on along the same line
+  (to rest at most, never reversing) for up to extrapolation_time, then ramps down on the quick stop
+  deceleration; the next target is taken as the continuation of that extrapolation (SYNC slots counted
+  on the drive's clock). extrapolation_time 0: linear interpolation from each SYNC's arrival, a late
+  SYNC bridged for at most half a period, then the drive holds. When the torque limit is hit the arm
+  lags and then overshoots.
 - fault injection: drive fault with EMCY, heartbeat stop, frozen TPDOs.
 Positions are in counts etc. on the bus, exactly like a real drive; units.JointScaling converts.
 """
@@ -596,9 +598,11 @@ class SimulatedDrive:
         window = 0.0 if self.lockstep else self.extrapolation_time
         horizon = period * (1.0 + JITTER_TOLERANCE) if window <= 0 else period
         planned, acceleration = self.planned_velocity, self.segment_acceleration
-        # Extrapolated: planned + acceleration (elapsed - period / 2) (segment speeds are the targets' half
-        # a period back); v_end its speed at the end of the extrapolation.
-        v_end = planned + acceleration * (window + 0.5 * period)
+        # With extrapolation the speed reference is second order: segment_velocity + acceleration (elapsed -
+        # period / 2), continuous from segment to segment (a segment's speed is the targets' half a period
+        # back), and the same line on past the segment's end for a missed SYNC; v_end is its speed at the
+        # end of the extrapolation.
+        v_end = segment_velocity + acceleration * (window + 0.5 * period)
         if v_end * planned < 0:
             v_end = 0.0
         cos = math.cos
@@ -615,13 +619,14 @@ class SimulatedDrive:
                 # The segment's speed; a SYNC that comes late: extrapolated (see the module docstring),
                 # or without extrapolation bridged for up to half a period, after which the drive holds.
                 elapsed += h
-                if elapsed <= horizon:
-                    velocity_reference = segment_velocity
-                elif window <= 0:
-                    velocity_reference = 0.0  # no extrapolation: the drive holds
+                if window <= 0:
+                    # no extrapolation: the segment's speed, then the drive holds
+                    velocity_reference = segment_velocity if elapsed <= horizon else 0.0
+                elif elapsed <= period:
+                    velocity_reference = segment_velocity + acceleration * (elapsed - 0.5 * period)
                 elif elapsed <= period + window:
                     # Missed SYNC: the last targets' motion goes on (constant acceleration), up to rest.
-                    velocity_reference = planned + acceleration * (elapsed - 0.5 * period)
+                    velocity_reference = segment_velocity + acceleration * (elapsed - 0.5 * period)
                     if velocity_reference * planned < 0:
                         velocity_reference = 0.0
                 else:
