@@ -576,9 +576,10 @@ def wallclock_figures(result: dict, held: dict, seconds: float) -> list[Figure]:
                f"{held['missed']} missed periods, longest stall {held['max_stall_ms']:.1f} ms"),
         Figure("can_wallclock_peak_jerk_ratio", ratio(result, "jerk"), "",
                f"peak tool jerk felt {result['jerk_felt']:.0f} m/s^3 over the plan's {result['jerk_planned']:.0f} "
-               f"m/s^3, same run; the drives' linear interpolation between 2 ms setpoints steps the speed reference "
-               f"each period, so the felt jerk exceeds the plan's even without a miss (the estimator on the plan's "
-               f"samples: {result['jerk_planned_estimated']:.0f} m/s^3); drives that hold: "
+               f"m/s^3, same run; between 2 ms setpoints the drives' speed reference is second order (its "
+               f"acceleration and the feed-forward torque step once a period), so the felt jerk exceeds the plan's "
+               f"even without a miss (the estimator on the plan's own samples: "
+               f"{result['jerk_planned_estimated']:.0f} m/s^3); drives that hold (linear interpolation): "
                f"{held['jerk_felt']:.0f} m/s^3, ratio {ratio(held, 'jerk'):.2f}"),
         Figure("can_wallclock_held_peak_accel_ratio", ratio(held, "accel"), "",
                "the same figure for drives that hold on a missed period (extrapolation_time 0, the stream pausing "
