@@ -322,24 +322,31 @@ def stop_this_process(seconds: float) -> tuple[float, float]:
 
 
 LEAD_IN = 1.0          # s: the quintic from where the arms rest to the first cycle's start
+# par4_sim's (make run's) Adept cycle: its default goal limits and clearance (sim.py --speed,
+# --acceleration, --clearance); the rest of the limits and the cycle from trajectory.yaml, as the node has them.
+SIM_SPEED, SIM_ACCELERATION, SIM_CLEARANCE = 3.8, 130.0, 0.005
 FELT_SPACING = 0.001   # s between the arm samples the felt acceleration and jerk are differenced at
 
 
 def adept_plan(q_now: np.ndarray, seconds: float):
-    """A joint trajectory as par4_sim's run_cycles sends it: the trajectory node's configured Adept cycle
-    and limits (config/trajectory.yaml), planned and checked by the trajectory core (MotionChecker,
-    torque scaling as configured), sampled at its sample period through the dynamics' inverse kinematics,
-    repeated back to back for `seconds`, after a LEAD_IN quintic from q_now to the cycle's start.
+    """A joint trajectory as par4_sim's run_cycles goal has the trajectory node send it: the configured
+    Adept cycle (config/trajectory.yaml) with par4_sim's clearance and speed and acceleration limits
+    (SIM_*), planned and checked by the trajectory core (MotionChecker, torque scaling as configured),
+    sampled at the node's sample period through the dynamics' inverse kinematics, repeated back to back
+    for `seconds`, after a LEAD_IN quintic from q_now to the cycle's start.
     (times, q, qd, qdd, info): info has the plan's tool peaks, the cycle's duration and count."""
+    import dataclasses
+
     from ..execution.settings import Settings
     from ..trajectory import CycleGeometry, plan_cycle
 
     settings = Settings.load()
     cfg = settings.cycle
     geometry = CycleGeometry.adept(cfg["center"], cfg["length"], cfg["direction"], cfg["lift_height"],
-                                   cfg["clearance_height"], cfg["rotation"], cfg["dwell_time"],
+                                   min(SIM_CLEARANCE, cfg["lift_height"]), cfg["rotation"], cfg["dwell_time"],
                                    touch_and_go=bool(cfg.get("touch_and_go", False)))
-    checked = settings.checker.plan(lambda limits: plan_cycle(geometry, limits), settings.limits,
+    limits = dataclasses.replace(settings.limits, max_speed=SIM_SPEED, max_acceleration=SIM_ACCELERATION)
+    checked = settings.checker.plan(lambda lim: plan_cycle(geometry, lim), limits,
                                     allow_scaling=settings.torque_scaling)
     if not checked.feasible:
         raise RuntimeError(f"Adept cycle infeasible: {checked.message}")
@@ -361,7 +368,7 @@ def adept_plan(q_now: np.ndarray, seconds: float):
     times = np.concatenate(parts_t)
     q, qd, qdd = (np.concatenate([p[i] for p in parts]) for i in range(3))
     info = {"peaks": checked.tool_peaks, "duration": duration, "count": count, "time_scaling": checked.time_scaling,
-            "limits": settings.limits, "cycles_start": LEAD_IN, "cycles_end": LEAD_IN + count * duration}
+            "limits": limits, "cycles_start": LEAD_IN, "cycles_end": LEAD_IN + count * duration}
     return times, q, qd, qdd, info
 
 
@@ -558,9 +565,9 @@ def wallclock_figures(result: dict, held: dict, seconds: float) -> list[Figure]:
         return r[f"{key}_felt"] / r[f"{key}_planned"] if r[f"{key}_planned"] > 0 else math.nan
 
     limits = result["limits"]
-    how = (f"{result['cycles']} Adept cycles of {result['cycle_s']:.3f} s ({seconds:.0f} s; trajectory.yaml's "
-           f"cycle and limits v {limits.max_speed:g} m/s, a {limits.max_acceleration:g} m/s^2, j {limits.max_jerk:g} "
-           f"m/s^3, planned and checked by the trajectory core as par4_sim runs them) streamed at 500 Hz by the bus "
+    how = (f"{result['cycles']} Adept cycles of {result['cycle_s']:.3f} s ({seconds:.0f} s; par4_sim's cycle, "
+           f"limits v {limits.max_speed:g} m/s, a {limits.max_acceleration:g} m/s^2, j {limits.max_jerk:g} m/s^3, "
+           f"clearance {SIM_CLEARANCE * 1e3:g} mm, planned and checked by the trajectory core as make run has them) streamed at 500 Hz by the bus "
            f"process to the simulated drives with physics on the wall clock (sim.lockstep false), the node's process "
            f"stopped 100 ms mid-stream; the arm angles sampled every {FELT_SPACING * 1e3:g} ms of each drive's own "
            f"loop clock (not at SYNC times), FK, second (third) differences")
