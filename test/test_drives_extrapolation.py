@@ -121,15 +121,31 @@ def stopping(t):
     return 0.6 + 3.0 * t - 3.0 * t * t, 3.0 - 6.0 * t, -6.0 if t < 0.5 else 0.0
 
 
-def test_extrapolation_stops_at_rest_and_never_reverses():
-    """The SYNCs stop 6 ms before the plan reaches rest and stay away 16 ms: the extrapolated motion
-    (constant deceleration) stops at rest instead of running backwards."""
+def test_a_missed_stretch_at_the_end_of_a_move_costs_next_to_nothing():
+    """The SYNCs stop 6 ms before the plan reaches rest and stay away 16 ms: the extrapolation runs on
+    through rest (it cannot tell a stop from a joint reversing mid-motion, which a Par4's joints do), by
+    no more than the plan's deceleration over the gap, and the arm settles at the end."""
     drive = enabled_drive(0.02, start=stopping)
-    times, q = stream(drive, stopping, 0.7, missed=set(range(247, 255)))
+    times, q = stream(drive, stopping, 0.8, missed=set(range(247, 255)))
     end = stopping(1.0)[0]
-    assert np.max(q) - end < 1e-4, np.max(q) - end
-    after = times > 0.5
-    assert np.all(np.diff(q[after]) > -1e-5), np.min(np.diff(q[after]))
+    gap = 0.016
+    assert np.max(np.abs(q[times > 0.49] - end)) < 0.5 * 6.0 * gap ** 2 + 1e-4, np.max(np.abs(q[times > 0.49] - end))
+    assert abs(q[-1] - end) < 1e-4 and drive.extrapolated_periods == 8
+
+
+def reversing(t):
+    """A joint that reverses mid-motion (as the Par4's do while the tool moves on): from 3 rad/s at
+    -15 rad/s^2, through rest at t = 0.2 s."""
+    return 0.6 + 3.0 * t - 7.5 * t * t, 3.0 - 15.0 * t, -15.0
+
+
+def test_a_joint_reversing_during_missed_periods_is_bridged_too():
+    """Missed periods right where the joint's speed goes through zero: the extrapolation goes through it
+    with the plan (stopping at rest instead felt several times the plan's acceleration)."""
+    baseline = felt_acceleration(*stream(enabled_drive(0.02, start=reversing), reversing, 0.4), after=0.1)
+    drive = enabled_drive(0.02, start=reversing)
+    felt = felt_acceleration(*stream(drive, reversing, 0.4, missed=set(range(98, 102))), after=0.1)
+    assert 14.0 < baseline < 16.5 and felt <= 1.2 * baseline, (felt, baseline)
 
 
 def constant_speed(t):

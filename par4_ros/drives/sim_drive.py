@@ -55,6 +55,7 @@ SLOT_LOCK = 0.05  # fraction of a SYNC's offset from its slot the drive's slot g
 # A SYNC up to this fraction of a period before a slot of the drive's grid is that slot's; one later, up
 # to a period late, is the slot before's: the master counts a SYNC as missed only a whole period late.
 SLOT_EARLY = 0.1
+ACCELERATION_PEAK_DECAY = 0.95  # per segment: how fast the extrapolation's acceleration bound forgets
 
 ABORT_CANNOT_MAP = 0x06040041
 ABORT_PDO_TOO_LONG = 0x06040042
@@ -258,6 +259,8 @@ class SimulatedDrive:
         self.segment_velocity = 0.0
         self.planned_velocity = 0.0       # the targets' own speed (segment_velocity without the correction)
         self.segment_acceleration = 0.0   # the targets' change of speed, for extrapolation
+        self.segment_jerk = 0.0           # ... and the change of that (extrapolation)
+        self.acceleration_peak = 0.0      # the largest recent |change of speed| (extrapolation's bound)
         self.extrapolated_periods = 0     # SYNC periods bridged by extrapolation so far
         self.quick_stop_velocity = 0.0
         self.last_sync_time: float | None = None
@@ -454,6 +457,7 @@ class SimulatedDrive:
             # Enabling: hold where the arm is, whatever target was sent while disabled.
             self.reference = self.segment_start = self.segment_end = self.q
             self.segment_velocity = self.planned_velocity = self.segment_acceleration = 0.0
+            self.segment_jerk = self.acceleration_peak = 0.0
             self.slot_time = None
             self.pending_target = None
         if self.state == State.QUICK_STOP_ACTIVE and previous_state != State.QUICK_STOP_ACTIVE:
@@ -472,6 +476,7 @@ class SimulatedDrive:
 
     def _brake(self) -> None:
         self.segment_velocity = self.planned_velocity = self.segment_acceleration = 0.0
+        self.segment_jerk = self.acceleration_peak = 0.0
         self.qd = 0.0
         self.torque = 0.0
         self.reference = self.segment_start = self.segment_end = self.q
@@ -561,19 +566,50 @@ class SimulatedDrive:
         expected, v_now = previous_target, v0
         if slots > 1:
             self.extrapolated_periods += slots - 1
+            # Where the extrapolation (see extrapolated_speed) took the target sequence by now, and its
+            # speed over the last period it bridged: integrated in the loop's steps (rare: after gaps only).
             tau = min((slots - 1) * period, window)
-            # The extrapolated speed (see _integrate) is v0 + a0 (tau + period / 2): segment speeds are
-            # the plan's half a period back. Where it reaches rest, the extrapolation stops.
-            v_now = v0 + a0 * tau
-            if (v0 + a0 * (tau + 0.5 * period)) * v0 < 0:
-                tau = max(-v0 / a0 - 0.5 * period, 0.0)
-                v_now = 0.0
-            expected = previous_target + (v0 + 0.5 * a0 * period) * tau + 0.5 * a0 * tau * tau
+            h = 1.0 / INTERNAL_RATE_HZ
+            n = max(1, round(tau / h))
+            speeds = [self.extrapolated_speed(v0 + 0.5 * a0 * period, (i + 0.5) * tau / n, window) for i in range(n)]
+            expected = previous_target + sum(speeds) * tau / n
+            last = max(1, round(period / (tau / n)))
+            v_now = sum(speeds[-last:]) / len(speeds[-last:])
         planned = (self.segment_end - expected) / period
         # (the correction: against where the reference should be by now on the new segment)
         self.segment_velocity = planned + 0.5 * (expected + planned * self.segment_elapsed - self.reference) / period
-        self.segment_acceleration = (planned - v_now) / period
+        # After bridged periods, the change of speed over all of them: the extrapolation's own error (a
+        # jerk it could not know) then goes into this segment's speed, not into its acceleration too.
+        acceleration = (planned - v_now) / period if slots == 1 else (planned - v0) / (slots * period)
+        self.segment_jerk = (acceleration - a0) / period if slots == 1 else 0.0
+        self.segment_acceleration = acceleration
+        self.acceleration_peak = max(abs(acceleration), ACCELERATION_PEAK_DECAY * self.acceleration_peak)
         self.planned_velocity = planned
+
+    def extrapolated_speed(self, v_end: float, tau: float, window: float) -> float:
+        """The speed reference tau s past the segment's end (speed v_end there) while no SYNC comes: the
+        last targets' acceleration goes on changing at their last jerk, within the largest acceleration
+        they had of late (the plan is jerk-limited; beyond what it did, nothing is guessed), through rest
+        if it goes there (a joint of the Par4 reverses mid-motion; at the end of a move the same error is
+        small: it ends at rest, at small acceleration); after `window` it ramps down to rest on the quick
+        stop deceleration."""
+        a0, jerk, peak = self.segment_acceleration, self.segment_jerk, self.acceleration_peak
+        t = min(tau, window)
+        if jerk != 0.0:
+            bound = math.copysign(peak, jerk)
+            reach = (bound - a0) / jerk  # when the acceleration meets the bound
+            if reach < 0.0:
+                reach = 0.0
+            if t <= reach:
+                speed = v_end + a0 * t + 0.5 * jerk * t * t
+            else:
+                speed = v_end + a0 * reach + 0.5 * jerk * reach * reach + bound * (t - reach)
+        else:
+            speed = v_end + a0 * t
+        if tau > window:
+            deceleration = max(self._od(cia402.QUICK_STOP_DECELERATION) / self._counts_per_rad, 1.0)
+            speed = math.copysign(max(abs(speed) - deceleration * (tau - window), 0.0), speed)
+        return speed
 
     def _integrate(self, dt: float, period: float, steps: int | None = None) -> None:
         """dt of physics: `steps` loop steps of 1 / INTERNAL_RATE_HZ (the drive's own clock), or in
@@ -600,11 +636,8 @@ class SimulatedDrive:
         planned, acceleration = self.planned_velocity, self.segment_acceleration
         # With extrapolation the speed reference is second order: segment_velocity + acceleration (elapsed -
         # period / 2), continuous from segment to segment (a segment's speed is the targets' half a period
-        # back), and the same line on past the segment's end for a missed SYNC; v_end is its speed at the
-        # end of the extrapolation.
-        v_end = segment_velocity + acceleration * (window + 0.5 * period)
-        if v_end * planned < 0:
-            v_end = 0.0
+        # back), extrapolated past the segment's end for a missed SYNC from v_end, its speed there.
+        v_end = segment_velocity + acceleration * 0.5 * period
         cos = math.cos
         samples = self.samples
         t = self.physics_time if self.physics_time is not None else 0.0
@@ -624,15 +657,9 @@ class SimulatedDrive:
                     velocity_reference = segment_velocity if elapsed <= horizon else 0.0
                 elif elapsed <= period:
                     velocity_reference = segment_velocity + acceleration * (elapsed - 0.5 * period)
-                elif elapsed <= period + window:
-                    # Missed SYNC: the last targets' motion goes on (constant acceleration), up to rest.
-                    velocity_reference = segment_velocity + acceleration * (elapsed - 0.5 * period)
-                    if velocity_reference * planned < 0:
-                        velocity_reference = 0.0
                 else:
-                    # Beyond the extrapolation: down to rest on the quick stop deceleration, never a hold.
-                    slowed = max(abs(v_end) - deceleration * (elapsed - period - window), 0.0)
-                    velocity_reference = math.copysign(slowed, v_end)
+                    # Missed SYNC: the last targets' motion goes on, then ramps down (extrapolated_speed).
+                    velocity_reference = self.extrapolated_speed(v_end, elapsed - period, window)
                 ff, step = feedforward, velocity_reference * h
             # Controller and plant at the same instant, then both advance by h.
             torque = kp * (reference - q) + kd * (velocity_reference - qd) + ff
