@@ -277,6 +277,24 @@ def test_evaluate_at_one_time_matches_the_array_path_and_differentiates(derivati
     assert np.allclose(P[0], p[0]) and np.allclose(P[-1], p[-1])
 
 
+def test_a_long_evaluation_goes_in_slices_with_the_same_values(monkeypatch):
+    """A minute of samples is evaluated a slice at a time (EVALUATE_SLICE per numpy call, so the bus
+    process's SYNC thread is never held for one long call): the same values as in one piece."""
+    from par4_ros.drives import playback
+
+    t = np.linspace(0.0, 6.0, 3001)
+    rng = np.random.default_rng(4)
+    p = np.cumsum(rng.normal(0, 0.001, (len(t), 4)), axis=0)
+    v = np.gradient(p, t, axis=0)
+    trajectory = JointTrajectory(t, p, v, np.gradient(v, t, axis=0))
+    times = np.concatenate([[-0.5], np.arange(0.0, 6.0, 0.0007), [6.5]])  # 8573 samples: 9 slices
+    sliced = trajectory.evaluate(times)
+    monkeypatch.setattr(playback, "EVALUATE_SLICE", len(times))
+    whole = trajectory.evaluate(times)
+    for a, b in zip(sliced, whole):
+        assert a.shape == b.shape == (len(times), 4) and np.array_equal(a, b)
+
+
 # -- config -------------------------------------------------------------------------------------
 def test_shipped_config_is_valid():
     config = BridgeConfig.from_parameters(PARAMS)

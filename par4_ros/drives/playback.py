@@ -131,7 +131,15 @@ class JointTrajectory:
             segment = np.minimum(np.maximum(np.searchsorted(times, t_array, side="right") - 1, 0), last)
             start = times[segment]
             s = np.minimum(np.maximum((t_array - start) / (times[segment + 1] - start), 0.0), 1.0)
-            values = (np.power.outer(s, _EXPONENTS)[:, None, None, :] @ self._derivatives[segment])[:, :, 0]
+            if len(s) <= EVALUATE_SLICE:
+                values = (np.power.outer(s, _EXPONENTS)[:, None, None, :] @ self._derivatives[segment])[:, :, 0]
+            else:
+                # In slices: a minute of samples at once would gather tens of MB in one numpy call, which
+                # holds the interpreter throughout (the bus process's SYNC thread waits for it).
+                values = np.concatenate([
+                    (np.power.outer(s[k:k + EVALUATE_SLICE], _EXPONENTS)[:, None, None, :]
+                     @ self._derivatives[segment[k:k + EVALUATE_SLICE]])[:, :, 0]
+                    for k in range(0, len(s), EVALUATE_SLICE)])
             p, v, a = values[:, 0], values[:, 1], values[:, 2]
             outside = (t_array < times[0]) | (t_array > times[-1])
             if outside.any():
@@ -144,6 +152,7 @@ class JointTrajectory:
 
 
 _EXPONENTS = np.arange(6)
+EVALUATE_SLICE = 1024  # samples evaluated per numpy call (evaluate)
 
 
 def _time_derivatives(coefficients: np.ndarray, times: np.ndarray) -> np.ndarray:
