@@ -13,9 +13,9 @@ heartbeat thread), so that four drives cost two Python threads. Each drive has:
   over the interpolation period), correcting its offset from the previous target over two periods, so
   SYNC jitter does not jerk it. With extrapolation_time > 0 (off lock-step) the speed reference is
   second order (the targets' speed plus their change of speed, continuous from segment to segment, on
-  the drive's own slot grid) and a missed SYNC is bridged: the reference goes on along the same line
-  (to rest at most, never reversing) for up to extrapolation_time, then ramps down on the quick stop
-  deceleration; the next target is taken as the continuation of that extrapolation (SYNC slots counted
+  the drive's own slot grid) and a missed SYNC is bridged: the reference goes on with the targets' last
+  speed, acceleration and jerk (extrapolated_speed) for up to extrapolation_time, then ramps down on the
+  quick stop deceleration; the next target is taken as the continuation of that extrapolation (SYNC slots counted
   on the drive's clock). extrapolation_time 0: linear interpolation from each SYNC's arrival, a late
   SYNC bridged for at most half a period, then the drive holds. When the torque limit is hit the arm
   lags and then overshoots.
