@@ -62,8 +62,9 @@ def _smoothstep(tau: np.ndarray) -> tuple[np.ndarray, ...]:
     d1 = 30 * t_squared * (rest * rest)
     inside = (tau > 0) & (tau < 1)
     d2 = np.where(inside, 60 * t * rest * (1 - 2 * t), 0.0)
-    d3 = np.where(inside, 60 - 360 * t + 360 * t * t, 0.0)
-    integral = t**4 * (2.5 - 3 * t + t * t) + np.maximum(tau - 1.0, 0.0)
+    t_360 = 360 * t  # the same products as 60 - 360 t + 360 t t, each computed once
+    d3 = np.where(inside, 60 - t_360 + t_360 * t, 0.0)
+    integral = t**4 * (2.5 - 3 * t + t_squared) + np.maximum(tau - 1.0, 0.0)
     return s, d1, d2, d3, integral
 
 
@@ -94,17 +95,27 @@ class DriftedArch(SampledPath):
 
     def _drift(self, t: np.ndarray) -> np.ndarray:
         """(4, N, 2): drift position, velocity, acceleration, jerk (horizontal), t unclamped."""
+        return np.stack(self._drift_columns(t), axis=2)
+
+    def _drift_columns(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """_drift(t)[:, :, 0] and [:, :, 1], each (4, N) and contiguous (the same values). Per
+        coordinate rather than (4, N, 2): numpy runs an inner loop of 2 elements on a last axis of 2,
+        which cost more than every other step of the drift."""
         W, dv = self.window, self.v_end - self.v_start
         tau = (t - self.t1) / W
         s, d1, d2, d3, integral = _smoothstep(tau)
-        s, d1, d2 = s[:, None], (d1 / W)[:, None], (d2 / W**2)[:, None]
-        out = np.empty((4, len(t), 2))
-        # velocity V_A + dV S(tau); position its integral; the correction adds e S(tau)
-        out[0] = t[:, None] * self.v_start + (W * integral)[:, None] * dv + s * self.correction
-        out[1] = self.v_start + s * dv + d1 * self.correction
-        out[2] = d1 * dv + d2 * self.correction
-        out[3] = d2 * dv + (d3 / W**3)[:, None] * self.correction
-        return out
+        d1, d2 = d1 / W, d2 / W**2
+        # velocity V_A + dV S(tau); position its integral; the correction adds e S(tau). Per order k:
+        # base_k + along_k dV + across_k e, summed in that order.
+        along, across = np.array([W * integral, s, d1, d2]), np.array([s, d1, d2, d3 / W**3])
+        columns = []
+        for axis in range(2):
+            column = along * dv[axis]
+            column[0] += t * self.v_start[axis]
+            column[1] += self.v_start[axis]
+            column += across * self.correction[axis]
+            columns.append(column)
+        return columns[0], columns[1]
 
     def evaluate(self, t: np.ndarray, extend: bool = False) -> np.ndarray:
         t = np.asarray(t, dtype=float)
@@ -114,7 +125,9 @@ class DriftedArch(SampledPath):
         after = t > self.arrival
         if after.any():  # the arch rests at its end: only the drift moves on
             out[1:, after, :] = 0.0
-        out[:, :, :2] += self._drift(t)
+        x, y = self._drift_columns(t)
+        out[:, :, 0] += x
+        out[:, :, 1] += y
         return out
 
     def stop_from(self, t0: float, gentleness: float = 1.0):
