@@ -46,8 +46,9 @@ class Segment:
         """out (4, N, 4) from the evaluated splines (each 4 arrays: value and 3 derivatives)."""
         h, v = np.asarray(h), np.asarray(v)  # (4, N): CartesianTrajectory hands over rows of one array
         for axis in range(3):  # per axis: cheaper than broadcasting into the strided (4, N, 3) view
-            out[:, :, axis] = h * self.u_h[axis] + v * self.u_v[axis]
-        out[0, :, :3] += self.origin
+            column = h * self.u_h[axis] + v * self.u_v[axis]
+            column[0] += self.origin[axis]  # the position's offset on a contiguous row (the same sum)
+            out[:, :, axis] = column
         out[:, :, 3] = phi
         return out
 
