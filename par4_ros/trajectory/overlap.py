@@ -194,6 +194,7 @@ def best_overlap(rise: float, top: float, distance: float, yaw_time: float, tran
     if distance <= 0 or top <= 0:
         return None
     a, j = a_limit * _SHRINK, j_limit * _SHRINK
+    a_squared = a * a
     cruise = v * (1.0 - 2e-5)
     phases = _ArchPhases(rise, rise, top, distance, trans, (end_acceleration, end_acceleration))
     b1_start = 0.4 * a if braking_hint is None else min(max(braking_hint, -0.5 * a), 0.95 * a)
@@ -212,23 +213,37 @@ def best_overlap(rise: float, top: float, distance: float, yaw_time: float, tran
             head_lost = b1 * t1 + (b1 + b2) * t2 / 2
             head_moment = b1 * t1 * t1 / 2 + b1 * (t1 * t2 + t2 * t2 / 2) + (b2 - b1) * (t1 * t2 / 2 + t2 * t2 / 3)
             head_gained = a1 * t1 / 2 + (a1 + a_h) * t2 / 2
-            speeds = {}
+            left = cruise - head_gained  # t3's numerator starts with it (left to right: the same floats)
+
+            def tail(b3: float) -> tuple[float, float, float]:
+                """t3, t4, t5 of pieces 3-5 for the end braking b3 (max() and min() spelt out: the
+                same values, NaN and the sign of a zero included, without the builtin calls)."""
+                rest = a_squared - b3 * b3
+                if rest < 0.0:
+                    rest = 0.0
+                a2 = math.sqrt(rest)
+                if a_h < a2:
+                    a2 = a_h
+                t4, t5 = math.hypot(a_h - a2, b3 - b2) / j, math.hypot(a2, b3) / j
+                return (left - (a_h + a2) * t4 / 2 - a2 * t5 / 2) / a_h, t4, t5
 
             def height(b3: float) -> float:  # pieces 3-5 added to the fixed head: the moments
-                a2 = min(math.sqrt(max(a * a - b3 * b3, 0.0)), a_h)
-                t4, t5 = math.hypot(a_h - a2, b3 - b2) / j, math.hypot(a2, b3) / j
-                t3 = (cruise - head_gained - (a_h + a2) * t4 / 2 - a2 * t5 / 2) / a_h
+                t3, t4, t5 = tail(b3)
                 if t3 < 0:
                     return math.inf
-                e3, e4 = head_time + t3, head_time + t3 + t4
+                e3 = head_time + t3
+                e4 = e3 + t4
                 moment = (head_moment + b2 * (head_time * t3 + t3 * t3 / 2)
                           + b2 * (e3 * t4 + t4 * t4 / 2) + (b3 - b2) * (e3 * t4 / 2 + t4 * t4 / 3)
                           + b3 * (e4 * t5 / 2 + t5 * t5 / 6))
-                speeds[b3] = head_lost + b2 * t3 + (b2 + b3) * t4 / 2 + b3 * t5 / 2
                 return moment - top
 
             b3 = _secant(height, hints["b3"], 0.0, a, 2e-8 * top)
-            return None if b3 is None else (b3, speeds[b3])
+            if b3 is None:
+                return None
+            # the speed lost, for the root only (the same pieces as its height: a pure function)
+            t3, t4, t5 = tail(b3)
+            return b3, head_lost + b2 * t3 + (b2 + b3) * t4 / 2 + b3 * t5 / 2
 
         stops = {}
 
