@@ -507,9 +507,10 @@ class Par4Dynamics:
             return math.inf
         # u * inertial <= limit - static when inertial > 0, >= -limit - static when inertial < 0; no
         # bound where the motion adds nothing (divided only where it does: no errstate needed).
-        room = np.where(inertial > 0, limits - static, -limits - static)
+        # (np.where of the limits, then one subtraction: the same differences as either side's own)
+        room = np.where(inertial > 0, limits, -limits) - static
         bound = np.divide(room, inertial, out=np.full(inertial.shape, np.inf), where=inertial != 0)
-        u = min(1.0, float(np.min(bound))) if bound.size else 1.0
+        u = min(1.0, float(bound.min())) if bound.size else 1.0
         if u <= 0.0:
             return math.inf  # a static load sits exactly at the limit and the motion pushes beyond it
         return max(1.0, 1.0 / math.sqrt(u))
