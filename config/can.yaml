@@ -31,11 +31,12 @@
                                 # arm, what the simulated drives model); full (Par4Dynamics per point, for a real robot)
     quick_stop_deceleration: 500.0  # rad/s^2 at the arm, written to the drives (0x6085)
     quick_stop_option: 2        # 0x605A: 2 = stop on the quick stop ramp, then switch on disabled
-    extrapolation_time: 0.02    # s [0, 0.1] the drives bridge missed SYNC periods by continuing the last
-                                # targets' motion (CSP extrapolation; the simulated drives do, off lock-step;
-                                # a real drive: its manual): the stream then follows the bus clock, a longer
-                                # stall mid-motion quick-stops. 0 = the drives hold: the stream pauses
-                                # (README "What a drive gets on a missed period")
+    extrapolation_time: 0.0     # s [0, 0.1] how long the drives bridge missed SYNC periods by continuing the
+                                # last targets' motion (CSP extrapolation: your drive's manual; e.g. 0.02 for
+                                # a drive set to extrapolate 10 periods): the stream then follows the bus clock
+                                # and a longer stall mid-motion quick-stops. 0 (the safe default for a drive
+                                # not checked: it holds) = the stream pauses. The simulated drives do what it
+                                # says, off lock-step (README "What a drive gets on a missed period")
     # -- a real bus (see README, can_bridge: "A real bus") --------------------------------------
     nmt_broadcast: false        # false: NMT commands addressed to each of our drives (a shared bus keeps
                                 # its other devices); true: to node 0, every device on the bus

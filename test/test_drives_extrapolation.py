@@ -184,7 +184,8 @@ def test_lockstep_drives_are_untouched_by_the_extrapolation_setting():
 
 def test_factory_extrapolates_only_off_lockstep():
     params = factory.default_parameters()
-    assert params["sim"]["lockstep"] is True and params["extrapolation_time"] > 0
+    assert params["sim"]["lockstep"] is True and params["extrapolation_time"] == 0.0  # a drive not checked holds
+    params["extrapolation_time"] = 0.02
     master, sims, _ = factory.build(params, MODEL)
     assert master.extrapolation_periods == 0
     assert all(d.extrapolation_time == 0.0 for d in sims.drives.values())

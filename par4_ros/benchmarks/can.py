@@ -394,6 +394,9 @@ def felt_on_drive_clock(model: Par4Model, samples, start: float, end: float) -> 
     return tool_peaks_felt(model, grid, q, float(np.median(np.diff(grid))) if len(grid) > 1 else FELT_SPACING)
 
 
+WALLCLOCK_EXTRAPOLATION = 0.02  # s: the simulated drives' extrapolation in the wall-clock stream
+
+
 def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrapolation: float | None = None,
                        twin: bool = True) -> dict:
     """The layout of issue 14: master and simulated drives (physics on the wall clock: sim.lockstep
@@ -599,13 +602,16 @@ def run() -> list[Figure]:
     # Before the streams, alone: the probe spins a core at real-time priority.
     figures = machine_figures(float(os.environ.get("PAR4_BENCH_PROBE_SECONDS", "10")))
     for period, label in ((0.002, "500hz"), (0.001, "1khz")):
-        result = bus_process_stream(period, seconds)
+        # Drives that bridge 20 ms (10 periods at 500 Hz) by extrapolation, as an AX8000 can be set up;
+        # can.yaml's default is 0 (a drive not checked holds): the held run below is that case.
+        result = bus_process_stream(period, seconds, extrapolation=WALLCLOCK_EXTRAPOLATION)
         reference = stream(period, seconds)
         floor = result["floor"]
         note = (f"{seconds:.0f} s of Adept cycles in the bus process (SCHED_FIFO {PROBE_PRIORITY} where permitted), "
                 f"4 simulated drives, physics on the wall clock, {result['ticks']} ticks; p50 {result['p50_ms']:.3f} ms, "
                 f"{result['stalls']} stalls (max {result['max_stall_ms']:.1f} ms), {result['extrapolated']} missed "
-                f"periods bridged by the drives' extrapolation, trajectory delayed {result['delay_s'] * 1e3:.0f} ms "
+                f"periods bridged by the drives' extrapolation ({WALLCLOCK_EXTRAPOLATION * 1e3:.0f} ms), "
+                f"trajectory delayed {result['delay_s'] * 1e3:.0f} ms "
                 f"by missed periods; faults: {'; '.join(result['faults']) or 'none'}. "
                 f"Before (master and drives in one process with the caller, as in the node until issue 14): "
                 f"{reference['missed']} missed, p99 {reference['p99_ms']:.3f} ms")
