@@ -161,7 +161,8 @@ def _kinematics_under_clients(params: list[str], out: pathlib.Path, clients: int
     p99 = lambda values: float(np.percentile(values, 99)) * 1e3 if values else math.nan  # noqa: E731
     return [
         Figure("kinematics_8_clients_answered", len(single) / expected, "",
-               f"fraction of {expected} single + {expected} batch calls answered ({len(failures)} clients failed)"),
+               f"fraction of {expected} single + {expected} batch calls answered ({len(failures)} clients failed"
+               + (f", the first: {failures[0][:160]}" if failures else "") + ")"),
         Figure("kinematics_8_clients_single_p99_ms", p99(single), "ms", "single-pose IK while 7 other clients call too"),
         Figure("kinematics_8_clients_batch1000_p99_ms", p99(batch), "ms", "1000-pose solve_ik_batch, same load"),
         Figure("kinematics_8_clients_rss_growth_mb", rss[1] - rss[0], "MB",
