@@ -199,7 +199,7 @@ def test_drive_fault_with_emcy_quick_stops_all_and_recovers_with_the_reset_edge(
 
 
 def test_garbage_frames_leave_bridge_and_strict_drives_unharmed():
-    from par4_ros.drives.sim_drive import send_garbage
+    from par4_ros.drives.sim_drive_set import send_garbage
     with strict_bridge(enable=True) as (master, drives):
         ids = master.config.node_ids
         # Frames that would command the drives (NMT, SYNC, their RPDOs and SDO requests) are left out.

@@ -18,7 +18,8 @@ from .drive_setup import drive_setups
 from .gripper import GripperOutputConfig
 from .homing import read_calibration
 from .master import ActuatorTorqueModel, BridgeConfig, DriveMaster, load_can_parameters
-from .sim_drive import MotorModel, SimulatedDriveSet
+from .sim_drive import MotorModel
+from .sim_drive_set import SimulatedDriveSet
 from .units import JointScaling
 
 FALLBACK_INERTIA = 0.08        # kg m^2: used only if the dynamics core cannot be loaded

@@ -219,7 +219,7 @@ class StreamingMixin:
                 self.fault(f"internal error in the SYNC loop: {error!r}")
             k += 1
 
-    def _missed(self, skipped: int, deadline: float) -> None:
+    def _missed(self, skipped: int, deadline: float) -> bool:
         """What `skipped` missed SYNC periods from `deadline` on do to the stream (caller holds the lock).
 
         Drives that extrapolate (extrapolation_periods > 0) went on with the last targets' motion: the
@@ -254,16 +254,24 @@ class StreamingMixin:
             if self.mode != Mode.ENABLED or not self._enabled_all:
                 return
             controlwords, targets, torques, _ = self._setpoints(evaluation_time)
+        _, error = self._send_setpoints(controlwords, targets, torques)
+        if error is not None:
+            self.stats.send_failures += 1
+            self.fault(f"RPDO send failed: {error}")
+
+    def _send_setpoints(self, controlwords, targets, torques):
+        """One RPDO1 per drive (controlword, target position, torque offset): (the target counts sent, the
+        last send error or None)."""
         counts = self.scaling.position_to_counts(targets)
         permille = self.scaling.torque_to_permille(torques) if torques is not None else np.zeros(len(self.drives), int)
+        failed = None
         for drive, controlword, count, torque in zip(self.drives, controlwords.tolist(), counts.tolist(),
                                                      permille.tolist()):
             try:
                 self._send(0x200 + drive.node_id, RPDO_FORMAT.pack(controlword, count, torque))
             except (can.CanError, struct.error) as error:
-                self.stats.send_failures += 1
-                self.fault(f"RPDO send failed: {error}")
-                return
+                failed = error
+        return counts, failed
 
     def _tick_once(self, evaluation_time: float, scheduled: float | None = None) -> None:
         """One SYNC period: SYNC, safety, setpoints, RPDOs. evaluation_time: when the drives reach the
@@ -308,15 +316,7 @@ class StreamingMixin:
         with self.lock:
             self._update_enable_state()
             controlwords, targets, torques, trajectory = self._setpoints(evaluation_time)
-        counts = self.scaling.position_to_counts(targets)
-        permille = self.scaling.torque_to_permille(torques) if torques is not None else np.zeros(len(self.drives), int)
-        failed = None
-        for drive, controlword, count, torque in zip(self.drives, controlwords.tolist(), counts.tolist(),
-                                                     permille.tolist()):
-            try:
-                self._send(0x200 + drive.node_id, RPDO_FORMAT.pack(controlword, count, torque))
-            except (can.CanError, struct.error) as error:
-                failed = error
+        counts, failed = self._send_setpoints(controlwords, targets, torques)
         if self.gripper.enabled:
             # The gripper's output as it must be at the next SYNC (a synchronous RPDO takes effect then).
             next_sync = (scheduled if scheduled is not None else stamp) + self.config.sync_period
