@@ -48,6 +48,8 @@
       path: 0.05                  # rad, max |commanded - measured| per joint while moving
       goal: 0.005                 # rad, max joint error at the end of a goal
       goal_time: 0.5              # s after the planned end allowed to reach the goal tolerance
+      stopped_velocity: 0.01      # rad/s: every joint's measured speed at most this for a goal to end (at rest;
+                                  # as ros2_control's stopped_velocity_tolerance); judged where joint_states carry velocity
       at_start: 0.001             # rad: closer than this to a cycle's start point needs no approach move
     callers:                      # who may send goals that move the robot ("*" = anyone; relative names are
       run_cycles: ["*"]           # in this node's namespace); read-only while the node runs. Cancel stays

@@ -39,6 +39,7 @@ import pytest
 
 from par4_msgs.msg import PickEvent
 from par4_ros.bag.reader import BagReader
+from par4_ros.config import load_parameters
 from par4_ros.kinematics import Par4Kinematics
 from par4_ros.model import Par4Model
 from par4_ros.nodes.pick_place import GRIPPER_LEAD
@@ -254,11 +255,15 @@ def judge(out, code: int, output: str, stall_skips: bool = True) -> None:
     bad = {s.state_name for s in states} & {"QUICK_STOP_ACTIVE", "FAULT_REACTION_ACTIVE", "FAULT"}
     assert not bad, bad
     enabled_until = max(_stamp(s.header) for s in states if s.state_name == "OPERATION_ENABLED")
-    # par4_sim disables the drives as soon as the result is in: the last joint states before, at rest
+    # par4_sim disables the drives as soon as the result is in: the last joint states before, at rest.
+    # The node ends a goal when the newest joint speeds are at most tolerances.stopped_velocity; the
+    # samples a few ms before that judgement may still show the servo's tail, so the speed is judged on
+    # the last sample before the drives were disabled, the positions over the whole window.
     window = (t >= enabled_until - 0.015) & (t <= enabled_until)
     assert window.sum() >= 2, window.sum()
     assert np.ptp(q[window], axis=0).max() < 1e-4, np.ptp(q[window], axis=0)
     speeds = np.array([list(m.velocity[:4]) for m in joint]) if len(joint[0].velocity) else None
-    if speeds is not None:
-        assert np.abs(speeds[window]).max() < 1e-2, speeds[window]  # rad/s
+    assert speeds is not None, "joint_states without velocities"
+    stopped = load_parameters(name="trajectory.yaml")["tolerances"]["stopped_velocity"]
+    assert np.abs(speeds[window][-1]).max() <= stopped, (stopped, speeds[window])  # rad/s
     assert math.isfinite(result["picks_per_minute"])

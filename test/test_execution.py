@@ -70,9 +70,9 @@ def test_an_unmeasured_cycle_is_explained_by_what_the_record_holds(settings):
     original = line.robot.joint_state
     gap = (start + 2 * period - 0.15, start + 2 * period + 0.15)
 
-    def lossy(q, stamp, now):
+    def lossy(q, stamp, now, velocity=None):
         if not gap[0] <= stamp <= gap[1]:
-            original(q, stamp, now)
+            original(q, stamp, now, velocity)
 
     line.robot.joint_state = lossy
     plan, outcome, _ = run_cycles(settings, line, execution, 4)
@@ -144,6 +144,38 @@ def test_move_to_reaches_the_target_and_the_path_tolerance_aborts(settings):
     outcome = execution.move_to(settings, PICK, settings.limits, True, True, 0.025,
                                 execution.tolerances(settings), line.cancel_requested)
     assert outcome.code == Code.PATH_TOLERANCE_VIOLATED and "path tolerance" in outcome.message
+
+
+def test_a_goal_ends_only_when_the_measured_joint_speeds_are_at_rest(settings):
+    """Where joint_states carry velocities, a goal ends when the joints are within the goal tolerance
+    and every measured speed is at most tolerances.stopped_velocity: a servo whose tail still creeps
+    (0.05 rad/s, positions already within the tolerance) holds the result back until it stops, and one
+    that never stops fails GOAL_TOLERANCE_VIOLATED saying so. Without velocities, positions only."""
+    target = np.array([0.1, 0.05, -0.9, 0.3])
+    stopped = settings.tolerances["stopped_velocity"]
+    assert 0 < stopped < 0.05
+
+    def move(line, execution):
+        start = line.t
+        outcome = execution.move_to(settings, target, settings.limits, True, True, 0.025,
+                                    execution.tolerances(settings), line.cancel_requested)
+        return outcome, line.t - start
+
+    line, execution = make_line(settings)
+    outcome, plain = move(line, execution)  # no velocities: settles on positions a few samples after the end
+    assert outcome.code == Code.SUCCESS, outcome.message
+
+    line, execution = make_line(settings)
+    creep_until = line.t + plain + 0.2
+    line.velocity = lambda t: [0.05 if t < creep_until else 0.2 * stopped, 0.0, 0.0, 0.0]
+    outcome, creeping = move(line, execution)
+    assert outcome.code == Code.SUCCESS, outcome.message
+    assert plain + 0.2 <= creeping <= plain + 0.2 + 4 * line.period, (plain, creeping)
+
+    line, execution = make_line(settings)
+    line.velocity = lambda t: [0.0, 0.0, -0.05, 0.0]
+    outcome, _ = move(line, execution)
+    assert outcome.code == Code.GOAL_TOLERANCE_VIOLATED and "still moving" in outcome.message, outcome.message
 
 
 def test_silence_aborts_with_timed_out_and_a_busy_execution_refuses(settings):

@@ -145,7 +145,10 @@ def test_markers_follow_marker_rate_of_measured_time(setup):
         publisher.publish(_joint_state(names, q + 1e-3 * k, 5e9 + k * 5e6))
         time.sleep(0.002)
     assert _until(lambda: len(completed) == 40)
-    time.sleep(0.2)
+    # Wait for the tenth marker on the receive side (a loaded machine delivers late), then long enough
+    # for an eleventh to show if the rate were wrong: the count is exact, its arrival time is not.
+    assert _until(lambda: len(markers) >= 10, timeout=20.0), len(markers)
+    time.sleep(0.3)
     assert len(markers) == 10
 
 

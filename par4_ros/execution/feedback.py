@@ -50,12 +50,14 @@ class StateBuffer:
         self.lock = threading.Lock()
         self.latest: tuple[float, np.ndarray] | None = None
         self.latest_receive = -math.inf
+        self.latest_velocity: np.ndarray | None = None  # of the newest sample; None: not measured
         self._recording: list | None = None
 
-    def add(self, stamp: float, q: np.ndarray, receive: float) -> None:
+    def add(self, stamp: float, q: np.ndarray, receive: float, velocity: np.ndarray | None = None) -> None:
         with self.lock:
             self.latest = (stamp, q)
             self.latest_receive = receive
+            self.latest_velocity = velocity
             if self._recording is not None:
                 self._recording.append((stamp, q))
 
@@ -142,9 +144,15 @@ class RobotFeedback:
         # Whose trajectory the drives play (DriveState.trajectory_source); `own` is set by the node.
         self.owner = StreamOwnerWatch(own="")
 
-    def joint_state(self, q: np.ndarray, stamp: float, now: float) -> None:
-        """One measurement of the four joints (in joint_names order), stamped (0 = unknown: now)."""
-        self.states.add(stamp if stamp > 0 else now, q, now)
+    def joint_state(self, q: np.ndarray, stamp: float, now: float, velocity: np.ndarray | None = None) -> None:
+        """One measurement of the four joints (in joint_names order), stamped (0 = unknown: now), with
+        their measured speeds where the message has them (finite, one per joint)."""
+        self.states.add(stamp if stamp > 0 else now, q, now, velocity)
+
+    def speed(self) -> float | None:
+        """The largest joint speed of the newest measurement, None where joint_states carry none."""
+        velocity = self.states.latest_velocity
+        return None if velocity is None else float(np.max(np.abs(velocity)))
 
     def drive_state(self, joint_name: str, state: int, state_name: str, position: float,
                     following_error: float, playback_delay: float, stamp: float, now: float,

@@ -68,6 +68,9 @@ class Tolerances:
     path: float        # rad of joint tracking error that aborts a goal
     goal: float        # rad of joint error allowed at the end
     goal_time: float   # s after the planned end to reach the goal tolerance
+    # rad/s of measured joint speed at most for the goal to end at rest (inf: not judged); judged only
+    # where joint_states carry velocities
+    stopped_velocity: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -179,7 +182,8 @@ class Execution:
         tol = settings.tolerances
         return Tolerances(finite_nonnegative("path_tolerance", path) or tol["path"],
                           finite_nonnegative("goal_tolerance", goal) or tol["goal"],
-                          finite_nonnegative("goal_time_tolerance", goal_time) or tol["goal_time"])
+                          finite_nonnegative("goal_time_tolerance", goal_time) or tol["goal_time"],
+                          float(tol.get("stopped_velocity", math.inf)))
 
     @staticmethod
     def check_endpoints(settings: Settings, poses: list[np.ndarray], names: list[str]) -> None:
@@ -437,9 +441,13 @@ class Execution:
                       np.array(following_e).reshape(-1, 4))
 
     def settle(self, timeline: Timeline, goal_tolerance: float, goal_time: float,
-               record: Record, on_stamps: bool = True) -> tuple[float, float | None]:
+               record: Record, on_stamps: bool = True,
+               stopped_velocity: float = math.inf) -> tuple[float, float | None]:
         """Wait up to goal_time after the end for every joint to be within goal_tolerance of the final
-        command; returns (final error, settle time or None).
+        command, and (where joint_states carry velocities) every measured joint speed at most
+        stopped_velocity: a goal's result means the robot is at rest, not passing through the tolerance
+        (a servo's tail after a stop crept at 0.02 rad/s when its result came); returns (final error,
+        settle time or None).
 
         The deadline is judged on the measurements' own stamps: a stall of this process (or of DDS)
         leaves the newest joint_states behind the clock, and judged on arrival a robot that settled in
@@ -468,7 +476,8 @@ class Execution:
                 errors = np.max(np.abs(record.q - target), axis=1)
                 error = float(errors[-1])
                 inside = errors <= goal_tolerance
-                if after.any() and inside[-1]:
+                speed = self.feedback.speed()
+                if after.any() and inside[-1] and (speed is None or speed <= stopped_velocity):
                     outside = np.flatnonzero(~inside)
                     settle = float(record.t[outside[-1] + 1]) if outside.size else float(record.t[0])
                     return error, settle
@@ -492,7 +501,8 @@ class Execution:
         goal_time = tolerances.goal_time if record.code == Code.SUCCESS else min(tolerances.goal_time,
                                                                                   STOP_SETTLE_MARGIN)
         final_error, settle = self.settle(timeline, tolerances.goal, goal_time, record,
-                                          on_stamps=record.code == Code.SUCCESS)
+                                          on_stamps=record.code == Code.SUCCESS,
+                                          stopped_velocity=tolerances.stopped_velocity)
         record.tp = self.feedback.delay_history.plan_times(record.t, record.tp)
         self.feedback.delay_history.stop()
         if record.code not in (Code.SUCCESS, Code.CANCELED):
@@ -505,8 +515,13 @@ class Execution:
         code, message = record.code, record.message
         if code == Code.SUCCESS and settle is None:
             code = Code.GOAL_TOLERANCE_VIOLATED
-            message = (f"final joint error {final_error:.4g} rad above the goal tolerance "
-                       f"{tolerances.goal:.4g} rad{detail}")
+            speed = self.feedback.speed()
+            if final_error <= tolerances.goal and speed is not None and speed > tolerances.stopped_velocity:
+                message = (f"still moving at the end: joint speed {speed:.4g} rad/s above the stopped velocity "
+                           f"{tolerances.stopped_velocity:.4g} rad/s{detail}")
+            else:
+                message = (f"final joint error {final_error:.4g} rad above the goal tolerance "
+                           f"{tolerances.goal:.4g} rad{detail}")
         return code, message, final_error, settle
 
     def event(self, event: Event, t: float, index: int = 0, planned: float = 0.0,

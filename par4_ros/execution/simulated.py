@@ -6,7 +6,8 @@ with the bridge's contract (stamp = start, a later piece replaces the rest from 
 Optionally the first piece reaches the bridge `late_start` s late (the bridge starts it now and plays
 the whole stream that much later), and drive_states (playback delay, following errors) are reported
 every `drive_state_period` s, received `drive_state_lag` s after their stamp (a loaded machine), and
-joint states can reach the node `state_lag` s after their stamps (a stalled process or DDS).
+joint states can reach the node `state_lag` s after their stamps (a stalled process or DDS), and
+carry the speeds `velocity(t)` gives (a servo's tail after the command has stopped).
 """
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ class SimulatedRobot:
         self.drive_state_lag = 0.0
         self._reports: list = []       # (received at, stamp, measured, commanded, delay)
         self.state_lag = 0.0           # s from a joint state's stamp to its arrival at the node
-        self._states: list = []        # (arrives at, stamp, measured)
+        self._states: list = []        # (arrives at, stamp, measured, velocity)
+        self.velocity = None           # t -> the joint speeds reported at t (rad/s); None: states without
         self.next_report = self.t
 
     @classmethod
@@ -62,15 +64,16 @@ class SimulatedRobot:
             self.t = self.next_state
             if self.t < self.silent_after:
                 measured = self.commanded(self.t - self.lag) + self.offset
-                self._states.append((self.t + self.state_lag, self.t, measured))
+                velocity = None if self.velocity is None else np.asarray(self.velocity(self.t), float)
+                self._states.append((self.t + self.state_lag, self.t, measured, velocity))
                 if math.isfinite(self.drive_state_period) and self.t >= self.next_report:
                     self._reports.append((self.t + self.drive_state_lag, self.t, measured,
                                           self.commanded(self.t),
                                           self.stream_delay if self.t >= self.delay_from else 0.0))
                     self.next_report = self.t + self.drive_state_period
             while self._states and self._states[0][0] <= self.t + 1e-12:
-                _, stamp, measured = self._states.pop(0)
-                self.robot.joint_state(measured, stamp, self.t)
+                _, stamp, measured, velocity = self._states.pop(0)
+                self.robot.joint_state(measured, stamp, self.t, velocity)
             while self._reports and self._reports[0][0] <= self.t:
                 _, stamp, measured, commanded, delay = self._reports.pop(0)
                 for k, name in enumerate(self.robot.joint_names):

@@ -106,6 +106,7 @@ RANGES = {
     "tolerances.path": (1e-5, math.pi),
     "tolerances.goal": (1e-6, 1.0),
     "tolerances.goal_time": (0.0, 60.0),
+    "tolerances.stopped_velocity": (1e-6, 10.0),
     "tolerances.at_start": (1e-7, 0.5),
 }
 DESCRIPTIONS = {
@@ -140,6 +141,7 @@ DESCRIPTIONS = {
     "tolerances.path": "rad of joint tracking error that aborts a goal",
     "tolerances.goal": "rad of joint error allowed at the end",
     "tolerances.goal_time": "s after the planned end to reach the goal tolerance",
+    "tolerances.stopped_velocity": "rad/s of measured joint speed at most for a goal to end at rest (where joint_states carry velocity)",
     "tolerances.at_start": "rad: this close to a cycle's start point needs no approach move",
     "callers.run_cycles": "node names that may send run_cycles goals ('*' = anyone); read-only",
     "callers.move_to": "node names that may send move_to goals ('*' = anyone); read-only",
@@ -449,14 +451,20 @@ class TrajectoryNode(Node):
             index = {name: k for k, name in enumerate(msg.name)}
             if not all(name in index for name in names):
                 return
-            q = np.array([positions[index[name]] for name in names], dtype=float)
+            order = [index[name] for name in names]
         elif len(positions) == 4:
-            q = np.array(positions, dtype=float)
+            order = [0, 1, 2, 3]
         else:
             return
+        q = np.array([positions[k] for k in order], dtype=float)
         if not np.all(np.isfinite(q)):
             return
-        self._robot.joint_state(q, stamp_to_seconds(msg.header.stamp), self._now())
+        # Speeds only where every joint has a finite one (the velocity array is optional in JointState).
+        velocity = np.array([msg.velocity[k] for k in order], dtype=float) \
+            if len(msg.velocity) == len(positions) else None
+        if velocity is not None and not np.all(np.isfinite(velocity)):
+            velocity = None
+        self._robot.joint_state(q, stamp_to_seconds(msg.header.stamp), self._now(), velocity)
 
     def _on_drive_state(self, msg: DriveState) -> None:
         self._robot.drive_state(msg.joint_name, msg.state, msg.state_name, msg.position, msg.following_error,
