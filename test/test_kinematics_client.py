@@ -128,3 +128,56 @@ def test_bad_arguments_are_refused(ros):
     with KinematicsClient(namespace=f"/nobody_{next(_COUNTER)}") as client:
         with pytest.raises(TypeError, match="PlanCycle"):
             client.call(PlanCycle.Request())
+
+
+# ------------------------------------------------------------------------------ many clients at once
+# A service's answers reach every client of that service (rmw_fastrtps and Cyclone DDS filter them in
+# the client, ros2/rclcpp#2397), so each client's response history also holds the answers to the
+# others. A client held up between sending and taking while more answers than its history depth go to
+# others finds its own pushed out; before the fix that call was never answered
+# (kinematics_8_clients_answered 0.70-1.0 in make bench).
+
+class _HeldUpOnce:
+    """A client's wait set whose first wait for an answer (a timeout above zero: after the request went
+    out) first runs `meanwhile`: the client's thread held up after sending its request, before taking
+    the answer, while other clients are answered (what the scheduler and the GIL do to a thread of a
+    busy process, here made certain)."""
+
+    def __init__(self, wait_set, meanwhile):
+        self._wait_set, self._meanwhile = wait_set, meanwhile
+
+    def wait(self, timeout_ns):
+        meanwhile = self._meanwhile
+        if meanwhile is not None and timeout_ns > 0:
+            self._meanwhile = None
+            meanwhile()
+        return self._wait_set.wait(timeout_ns)
+
+    def __getattr__(self, name):
+        return getattr(self._wait_set, name)
+
+
+def test_a_client_held_up_while_others_are_answered_still_gets_its_answer(served):
+    from par4_ros.codes import Code
+    from par4_ros.nodes.kinematics_client import KinematicsClient
+
+    node, _ = served
+    namespace = node.get_namespace()
+    with KinematicsClient(namespace=namespace, timeout=5.0) as held_up, \
+            KinematicsClient(namespace=namespace, timeout=5.0) as other:
+        assert held_up.wait_for_services(timeout=10.0) and other.wait_for_services(timeout=10.0)
+        depth = next(c for c in held_up.node.clients if c.srv_name.rsplit("/", 1)[-1] == "solve_ik").qos_profile.depth
+        other_answers = []
+
+        def others_answered():  # three history depths of answers to the other client
+            for k in range(3 * depth):
+                other_answers.append(other.solve_ik_one(0.001 * k, 0.0, -0.9, 0.0)[1])
+
+        held_up._wait_set = _HeldUpOnce(held_up._wait_set, others_answered)
+        q, code, _ = held_up.solve_ik_one(0.05, -0.02, -0.85, 0.1)
+    assert other_answers == [Code.SUCCESS] * (3 * depth)  # the hold-up really happened, and was answered
+    assert held_up.resends == 1  # its first answer was pushed out of the history; answered after the re-send
+    expected = node.kin.inverse(np.array([0.05, -0.02, -0.85, 0.1]))
+    assert code == Code.SUCCESS
+    np.testing.assert_allclose(q, expected.q, atol=1e-12)  # its own answer, not another client's
+

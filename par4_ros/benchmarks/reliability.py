@@ -119,7 +119,7 @@ def _kinematics_under_clients(params: list[str], out: pathlib.Path, clients: int
     namespace = f"/bench_kin_clients_{os.getpid()}"
     process = ManagedProcess("kinematics", executable_path("kinematics") + ros_args(namespace, params), out / "kin.log")
     process.start()
-    single, batch, failures = [], [], []
+    single, batch, failures, resends = [], [], [], []
     lock = threading.Lock()
     X = np.column_stack([np.linspace(-0.1, 0.1, 1000), np.zeros(1000), np.full(1000, -0.9), np.zeros(1000)])
 
@@ -137,6 +137,9 @@ def _kinematics_under_clients(params: list[str], out: pathlib.Path, clients: int
                         with lock:
                             single.append(t1 - t0)
                             batch.append(t2 - t1)
+                if record:
+                    with lock:
+                        resends.append(client.resends)
         except Exception as error:  # noqa: BLE001 - counted as unanswered
             with lock:
                 failures.append(repr(error))
@@ -161,8 +164,10 @@ def _kinematics_under_clients(params: list[str], out: pathlib.Path, clients: int
     p99 = lambda values: float(np.percentile(values, 99)) * 1e3 if values else math.nan  # noqa: E731
     return [
         Figure("kinematics_8_clients_answered", len(single) / expected, "",
-               f"fraction of {expected} single + {expected} batch calls answered ({len(failures)} clients failed"
-               + (f", the first: {failures[0][:160]}" if failures else "") + ")"),
+               f"fraction of {expected} single + {expected} batch calls answered within 10 s ({len(failures)} clients "
+               "failed" + (f", the first: {failures[0][:160]}" if failures else "") + f"; {sum(resends)} requests "
+               "re-sent by the clients because their answer may have been pushed out of the response history by "
+               "the answers to the others); goal 1"),
         Figure("kinematics_8_clients_single_p99_ms", p99(single), "ms", "single-pose IK while 7 other clients call too"),
         Figure("kinematics_8_clients_batch1000_p99_ms", p99(batch), "ms", "1000-pose solve_ik_batch, same load"),
         Figure("kinematics_8_clients_rss_growth_mb", rss[1] - rss[0], "MB",

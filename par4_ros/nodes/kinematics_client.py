@@ -11,6 +11,18 @@ The client owns a small node of its own (no parameter services) and waits on its
 with a wait set of its own, as the node's DirectLoop does on the other side: no executor rebuilds a
 wait set or runs a task per call. Do not add `client.node` to an executor: the executor would take the
 responses. Calls from several threads are served one at a time.
+
+Every answer of a service goes to every client of that service; each client drops the answers to the
+others (rmw_fastrtps and Cyclone DDS, ros2/rclcpp#2397). So a client's response history also fills
+with the others' answers, and a client whose thread is held up between sending and taking (a busy
+process, the GIL) while more answers than its history depth go to others finds its own pushed out:
+with rclpy's default depth 10 and 8 clients in one process, 1 to 3 calls in 800 were never answered
+(the node had taken each request and sent its answer). This client keeps a deeper history
+(RESPONSE_HISTORY_DEPTH) and counts what it takes (rmw takes one answer at a time, and gives nothing
+back for another client's); once it has taken a history's worth of others' answers since it sent
+without finding its own, its answer may have been pushed out, and only then it re-sends the request. The services compute answers from the request alone (no state changes),
+so a re-sent request is safe; whichever answer comes first is returned, a later one dropped.
+`resends` counts them.
 """
 from __future__ import annotations
 
@@ -25,6 +37,7 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.context import Context
 from rclpy.guard_condition import GuardCondition
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, qos_profile_services_default
 
 from par4_msgs.srv import AnalyzePose, SolveFK, SolveFKBatch, SolveIK, SolveIKBatch
 
@@ -33,6 +46,14 @@ from .common import yaw_quaternion
 from .direct_loop import _WAIT_SET, direct_loop_available
 
 _NAMES = itertools.count()
+
+# Answers to other clients this client's history holds before its own is pushed out (rclpy's default
+# is 10). Deeper means fewer re-sends, at the cost of memory while it is idle: up to this many
+# answers of each service (36 kB for a 1000-pose batch).
+RESPONSE_HISTORY_DEPTH = 32
+_CLIENT_QOS = QoSProfile(history=qos_profile_services_default.history, depth=RESPONSE_HISTORY_DEPTH,
+                         reliability=qos_profile_services_default.reliability,
+                         durability=qos_profile_services_default.durability)
 
 
 class ServiceTimeout(TimeoutError):
@@ -51,13 +72,15 @@ class KinematicsClient:
         self.node = Node(f"par4_kinematics_client_{os.getpid()}_{next(_NAMES)}", namespace=namespace or "/",
                          context=context, start_parameter_services=False)
         # by request type: call() finds the service of a request in one lookup
-        self._clients = {srv_type.Request: self.node.create_client(srv_type, name) for srv_type, name in (
+        self._clients = {srv_type.Request: self.node.create_client(srv_type, name, qos_profile=_CLIENT_QOS)
+                         for srv_type, name in (
             (SolveIK, "solve_ik"), (SolveFK, "solve_fk"), (SolveIKBatch, "solve_ik_batch"),
             (SolveFKBatch, "solve_fk_batch"), (AnalyzePose, "analyze_pose"))}
         self._wake = GuardCondition(None, None, context=self.node.context)
         self._wait_set = _WAIT_SET(0, 1, 0, 1, 0, 0, self.node.context.handle)
         self._lock = threading.Lock()
         self._closed = False
+        self.resends = 0  # requests sent again because their answer may have been pushed out
 
     # ------------------------------------------------------------------------------ life cycle
     def wait_for_services(self, timeout: float = 5.0) -> bool:
@@ -97,23 +120,36 @@ class KinematicsClient:
     def _send_and_wait(self, client, request, timeout: float):
         response_type = client.srv_type.Response
         context = self.node.context
-        sequence = client.handle.send_request(request)
+        for _ in range(RESPONSE_HISTORY_DEPTH):  # the history holds no more: empty after as many takes
+            client.handle.take_response(response_type)  # (1 us each; none is this call's answer)
+        sequences = {client.handle.send_request(request)}
+        others_since_sent = 0
         deadline = time.monotonic() + timeout
         while True:
-            header, response = client.handle.take_response(response_type)
-            while header is not None:
-                if header.request_id.sequence_number == sequence:
-                    return response
-                header, response = client.handle.take_response(response_type)  # a late answer: drop
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise ServiceTimeout(f"{client.srv_name}: no answer within {timeout:g} s")
+            if self._wait(client, remaining):
+                # One answer taken: this call's, or another's (rmw drops those and gives nothing back)
+                header, response = client.handle.take_response(response_type)
+                if header is not None and header.request_id.sequence_number in sequences:
+                    return response
+                others_since_sent += 1
+                if others_since_sent >= RESPONSE_HISTORY_DEPTH:
+                    # A history's worth of answers came in after ours could have: ours may have been pushed out.
+                    sequences.add(client.handle.send_request(request))
+                    others_since_sent = 0
+                    self.resends += 1
             if self._closed or not context.ok():
                 raise RuntimeError("client closed while waiting")
-            self._wait_set.clear_entities()
-            self._wait_set.add_client(client.handle)
-            self._wait_set.add_guard_condition(self._wake.handle)
-            self._wait_set.wait(int(remaining * 1e9))
+
+    def _wait(self, client, timeout: float) -> bool:
+        """Wait up to timeout s; True if an answer (this call's or another client's) is there to take."""
+        self._wait_set.clear_entities()
+        self._wait_set.add_client(client.handle)
+        self._wait_set.add_guard_condition(self._wake.handle)
+        self._wait_set.wait(int(timeout * 1e9))
+        return bool(self._wait_set.get_ready_entities("client"))
 
     def solve_ik(self, poses: list[PoseStamped], timeout: float | None = None) -> SolveIK.Response:
         return self.call(SolveIK.Request(poses=list(poses)), timeout)
