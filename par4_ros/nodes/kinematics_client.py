@@ -20,9 +20,9 @@ with rclpy's default depth 10 and 8 clients in one process, 1 to 3 calls in 800 
 (the node had taken each request and sent its answer). This client keeps a deeper history
 (RESPONSE_HISTORY_DEPTH) and counts what it takes (rmw takes one answer at a time, and gives nothing
 back for another client's); once it has taken a history's worth of others' answers since it sent
-without finding its own, its answer may have been pushed out, and only then it re-sends the request. The services compute answers from the request alone (no state changes),
-so a re-sent request is safe; whichever answer comes first is returned, a later one dropped.
-`resends` counts them.
+without finding its own, its answer may have been pushed out, and only then it re-sends the request.
+The services compute answers from the request alone (no state changes), so a re-sent request is
+safe; whichever answer comes first is returned, a later one dropped. `resends` counts them.
 """
 from __future__ import annotations
 
