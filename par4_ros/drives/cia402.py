@@ -22,7 +22,10 @@ TORQUE_ACTUAL = 0x6077
 TARGET_POSITION = 0x607A
 QUICK_STOP_DECELERATION = 0x6085
 TORQUE_OFFSET = 0x60B2
+INTERPOLATION_SUB_MODE = 0x60C0      # interpolated position mode (7): 0 = linear
+INTERPOLATION_DATA_RECORD = 0x60C1   # :01 the position record x1, appended to the input buffer
 INTERPOLATION_PERIOD = 0x60C2
+INTERPOLATION_DATA_CONFIGURATION = 0x60C4  # the input buffer (see ip_buffer.py)
 DEVICE_TYPE = 0x1000
 ERROR_REGISTER = 0x1001
 HEARTBEAT_PRODUCER_TIME = 0x1017
@@ -39,11 +42,13 @@ HOMING_ACCELERATION = 0x609A
 SUPPORTED_DRIVE_MODES = 0x6502
 
 MODE_HOMING = 6
+MODE_IP = 7   # interpolated position (with an input buffer: ip_buffer.py)
 MODE_CSP = 8  # cyclic synchronous position
 MODE_NAMES = {1: "profile position", 3: "profile velocity", 4: "profile torque", 6: "homing",
               7: "interpolated position", 8: "cyclic synchronous position", 9: "cyclic synchronous velocity",
               10: "cyclic synchronous torque"}
 SUPPORTED_HOMING = 1 << 5  # 0x6502 bits
+SUPPORTED_IP = 1 << 6
 SUPPORTED_CSP = 1 << 7
 DEVICE_TYPE_SERVO = 0x00020192  # CiA 402 profile, servo drive
 
@@ -93,6 +98,8 @@ SW_FOLLOWING_ERROR = 1 << 13
 SW_HOMING_ATTAINED = 1 << 12  # homing mode
 SW_HOMING_ERROR = 1 << 13     # homing mode
 CW_HOMING_START = 1 << 4      # homing mode: operation start on its rising edge
+CW_ENABLE_IP = 1 << 4         # interpolated position mode: enable ip mode (records are consumed)
+SW_IP_ACTIVE = 1 << 12        # interpolated position mode: ip mode active
 
 # (mask, value, state) in the order of CiA 402's statusword table.
 _STATE_PATTERNS = (

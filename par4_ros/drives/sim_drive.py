@@ -36,7 +36,7 @@ import canopen
 from canopen import objectdictionary as odlib
 from canopen.sdo import SdoAbortedError
 
-from . import cia402, emcy
+from . import cia402, emcy, ip_buffer
 from .cia402 import State
 from .gripper import BIT_MASK_SUB, DIGITAL_OUTPUTS, PHYSICAL_OUTPUTS_SUB
 from .units import JointScaling
@@ -104,9 +104,13 @@ MAPPABLE = {
     cia402.TORQUE_ACTUAL: ("<h", odlib.INTEGER16),
     cia402.MODES_OF_OPERATION_DISPLAY: ("<b", odlib.INTEGER8),
     DIGITAL_OUTPUTS: ("<I", odlib.UNSIGNED32),  # sub 1 only (MAPPABLE_SUB)
+    cia402.INTERPOLATION_DATA_RECORD: ("<i", odlib.INTEGER32),  # sub 1 (x1): appended to the input buffer
 }
-MAPPABLE_SUB = {DIGITAL_OUTPUTS: PHYSICAL_OUTPUTS_SUB}  # the sub-index that maps (others: 0)
-RPDO_WRITABLE = (cia402.CONTROLWORD, cia402.TARGET_POSITION, cia402.TORQUE_OFFSET, DIGITAL_OUTPUTS)
+# the sub-index that maps (others: 0)
+MAPPABLE_SUB = {DIGITAL_OUTPUTS: PHYSICAL_OUTPUTS_SUB, cia402.INTERPOLATION_DATA_RECORD: 1}
+RPDO_WRITABLE = (cia402.CONTROLWORD, cia402.TARGET_POSITION, cia402.TORQUE_OFFSET, DIGITAL_OUTPUTS,
+                 cia402.INTERPOLATION_DATA_RECORD)
+OPERATING_MODES = (cia402.MODE_CSP, cia402.MODE_IP)  # 0x6060 values the simulated drive accepts
 N_PDO = 4  # RPDO1..4, TPDO1..4
 
 
@@ -140,7 +144,8 @@ def build_object_dictionary(node_id: int, rated_torque_mnm: int) -> canopen.Obje
     od.add_object(_variable("Following error time out", cia402.FOLLOWING_ERROR_TIMEOUT, 0, u16, 0))
     od.add_object(_variable("Max torque", cia402.MAX_TORQUE, 0, u16, 3000))
     od.add_object(_variable("Max motor speed", cia402.MAX_MOTOR_SPEED, 0, u32, 10000))
-    od.add_object(_variable("Supported drive modes", cia402.SUPPORTED_DRIVE_MODES, 0, u32, cia402.SUPPORTED_CSP, "ro"))
+    od.add_object(_variable("Supported drive modes", cia402.SUPPORTED_DRIVE_MODES, 0, u32,
+                                cia402.SUPPORTED_CSP | cia402.SUPPORTED_IP, "ro"))
     limits = odlib.ODRecord("Software position limit", cia402.SOFTWARE_POSITION_LIMIT)
     limits.add_member(_variable("Highest sub-index", cia402.SOFTWARE_POSITION_LIMIT, 0, u8, 2, "ro"))
     limits.add_member(_variable("Min position limit", cia402.SOFTWARE_POSITION_LIMIT, 1, i32, -2 ** 31))
@@ -171,8 +176,21 @@ def build_object_dictionary(node_id: int, rated_torque_mnm: int) -> canopen.Obje
     outputs.add_member(_variable("Physical outputs", DIGITAL_OUTPUTS, PHYSICAL_OUTPUTS_SUB, u32, 0, mappable=True))
     outputs.add_member(_variable("Bit mask", DIGITAL_OUTPUTS, BIT_MASK_SUB, u32, 0))
     od.add_object(outputs)
+    record = odlib.ODArray("Interpolation data record", cia402.INTERPOLATION_DATA_RECORD)
+    record.add_member(_variable("Highest sub-index", cia402.INTERPOLATION_DATA_RECORD, 0, u8, 1, "ro"))
+    record.add_member(_variable("Parameter x1", cia402.INTERPOLATION_DATA_RECORD, 1, i32, 0, mappable=True))
+    od.add_object(record)
+    od.add_object(_variable("Interpolation sub mode select", cia402.INTERPOLATION_SUB_MODE, 0, i16, 0))
+    configuration = odlib.ODRecord("Interpolation data configuration", cia402.INTERPOLATION_DATA_CONFIGURATION)
+    for sub, (name, data_type, default, access) in enumerate((
+            ("Highest sub-index", u8, 6, "ro"), ("Maximum buffer size", u32, ip_buffer.MAX_BUFFER_SIZE, "ro"),
+            ("Actual buffer size", u32, ip_buffer.MAX_BUFFER_SIZE, "rw"), ("Buffer organisation", u8, 0, "rw"),
+            ("Buffer position", odlib.UNSIGNED16, 0, "rw"), ("Size of data record", u8, ip_buffer.RECORD_POSITION, "wo"),
+            ("Buffer clear", u8, 0, "wo"))):
+        configuration.add_member(_variable(name, cia402.INTERPOLATION_DATA_CONFIGURATION, sub, data_type, default, access))
+    od.add_object(configuration)
     for index, (fmt, data_type) in MAPPABLE.items():
-        if index == DIGITAL_OUTPUTS:
+        if index in (DIGITAL_OUTPUTS, cia402.INTERPOLATION_DATA_RECORD):
             continue
         od.add_object(_variable(f"0x{index:04X}", index, 0, data_type, 0,
                                 "rw" if index in RPDO_WRITABLE else "ro", mappable=True))
@@ -262,6 +280,13 @@ class SimulatedDrive:
         self.segment_jerk = 0.0           # ... and the change of that (extrapolation)
         self.acceleration_peak = 0.0      # the largest recent |change of speed| (extrapolation's bound)
         self.extrapolated_periods = 0     # SYNC periods bridged by extrapolation so far
+        # Interpolated position mode (7): the input buffer (0x60C4), consumed one record per period on
+        # the drive's slot grid while ip mode is active (OPERATION_ENABLED and controlword bit 4).
+        self.ip_buffer = ip_buffer.InterpolationBuffer()
+        self.ip_active = False
+        self.underrun_periods = 0         # slots that found the buffer empty (the reference extrapolated)
+        self._slots_without_record = 0    # ... since the last record
+        self.clock = time.monotonic       # stamps a record's arrival (off lock-step)
         self.quick_stop_velocity = 0.0
         self.last_sync_time: float | None = None
         # Off lock-step, the drive's loop runs on its own clock: fixed steps of 1 / INTERNAL_RATE_HZ up to
@@ -305,8 +330,10 @@ class SimulatedDrive:
 
     def statusword(self) -> int:
         extra = 0
-        if self.state == State.OPERATION_ENABLED and self.mode == cia402.MODE_CSP:
-            extra |= cia402.SW_FOLLOWS_COMMAND
+        mode = self.mode
+        if self.state == State.OPERATION_ENABLED and (mode == cia402.MODE_CSP or mode == cia402.MODE_IP):
+            if mode == cia402.MODE_CSP or self.ip_active:
+                extra |= cia402.SW_FOLLOWS_COMMAND  # (bit 12: ip mode active in mode 7)
             if abs(self.segment_end - self.q) < 1e-3 and abs(self.qd) < 1e-2:
                 extra |= cia402.SW_TARGET_REACHED
             window = self._od(cia402.FOLLOWING_ERROR_WINDOW)
@@ -352,6 +379,8 @@ class SimulatedDrive:
             return self.actual_values()[index]
         if index == 0x1001:
             return self.error_register
+        if index == cia402.INTERPOLATION_DATA_CONFIGURATION:
+            return self.ip_buffer.read(subindex)
         return None
 
     def _on_sdo_write(self, index, subindex, od, data):
@@ -368,8 +397,16 @@ class SimulatedDrive:
             if self.physical_outputs != before:
                 self.output_log.append((time.monotonic(), self.physical_outputs))
         elif index == cia402.MODES_OF_OPERATION:
-            if value != cia402.MODE_CSP:
-                raise SdoAbortedError(ABORT_VALUE_RANGE)  # only CSP is simulated
+            if value not in OPERATING_MODES:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # only CSP and interpolated position are simulated
+        elif index == cia402.INTERPOLATION_DATA_CONFIGURATION:
+            if not self.ip_buffer.check_write(subindex, value):
+                raise SdoAbortedError(ABORT_VALUE_RANGE)
+        elif index == cia402.INTERPOLATION_SUB_MODE:
+            if value != 0:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # linear only
+        elif index == cia402.INTERPOLATION_DATA_RECORD and subindex == 1:
+            self._push_record(value)
         elif 0x1600 <= index < 0x1600 + N_PDO or 0x1A00 <= index < 0x1A00 + N_PDO:
             if subindex == 0:
                 self._check_mapping(index, value)
@@ -437,6 +474,7 @@ class SimulatedDrive:
         self.pending_outputs = None
         if reset_application:
             self.outputs = 0  # the application's objects back to their defaults (bit mask too)
+            self.ip_buffer.reset()
         if reset_application or self.state == State.NOT_READY_TO_SWITCH_ON:
             self.state = State.SWITCH_ON_DISABLED  # self-test passed (transition 1)
             self.error_register = 0
@@ -462,14 +500,39 @@ class SimulatedDrive:
             self.pending_target = None
         if self.state == State.QUICK_STOP_ACTIVE and previous_state != State.QUICK_STOP_ACTIVE:
             self.quick_stop_velocity = self.qd
+        active = (self.state == State.OPERATION_ENABLED and bool(controlword & cia402.CW_ENABLE_IP)
+                  and self.mode == cia402.MODE_IP)
+        if active != self.ip_active:
+            self._set_ip_active(active)
         if previous_state == State.FAULT and self.state == State.SWITCH_ON_DISABLED:
             self.error_register = 0
+
+    def _set_ip_active(self, active: bool) -> None:
+        """Interpolation starts from an empty buffer and the reference where it stands; when it stops (a
+        quick stop, halt, fault, disable, bit 4 cleared) the records left are dropped: they belonged to
+        a motion that is over, and a restart must not play them."""
+        self.ip_active = active
+        self.ip_buffer.clear()
+        self.slot_time = None
+        self._slots_without_record = 0
+        self.segment_end = self.segment_start = self.reference
+        self.segment_velocity = self.planned_velocity = self.segment_acceleration = 0.0
+        self.segment_jerk = self.acceleration_peak = 0.0
+        self.segment_elapsed = 0.0
+
+    def _push_record(self, counts: int) -> None:
+        """A record (0x60C1:01, with the torque offset of the same RPDO if 0x60C4:05 says so) into the
+        input buffer, stamped with its arrival on the drive's clock."""
+        if self.mode == cia402.MODE_IP:
+            self.ip_buffer.push(-math.inf if self.lockstep else self.clock(), counts, self.pending_torque_offset)
 
     def inject_fault(self, code: int, send: Callable[[int, bytes], None]) -> None:
         """A drive fault: fault reaction (power stage off, brake), FAULT, EMCY with `code`."""
         self.state = State.FAULT_REACTION_ACTIVE
         self._brake()
         self.state = State.FAULT
+        if self.ip_active:
+            self._set_ip_active(False)
         self.error_register |= 0x01 | (0x02 if (code >> 12) == 0x2 else 0) | (0x10 if (code >> 12) == 0x8 else 0)
         self.last_emcy_code = code
         send(0x80 + self.node_id, emcy.encode(code, self.error_register))
@@ -489,6 +552,7 @@ class SimulatedDrive:
             return False
         if len(data) != layout.size:
             return False
+        record = None
         for (index, _), value in zip(layout.entries, layout.codec.unpack(data)):
             if index == cia402.CONTROLWORD:
                 self.apply_controlword(value)
@@ -498,6 +562,10 @@ class SimulatedDrive:
                 self.pending_torque_offset = value
             elif index == DIGITAL_OUTPUTS:
                 self.pending_outputs = value  # synchronous: the outputs switch at the next SYNC
+            elif index == cia402.INTERPOLATION_DATA_RECORD:
+                record = value
+        if record is not None:
+            self._push_record(record)  # after the whole RPDO: its torque offset goes with the record
         self.rpdo_count += 1
         return True
 
@@ -506,7 +574,10 @@ class SimulatedDrive:
             self.last_sync_time = now
             return
         period = self.interpolation_period
-        if self.lockstep:
+        buffered = self.ip_active
+        if buffered:
+            self._run_buffered(now, period)
+        elif self.lockstep:
             self._integrate(period, period)  # the plant advances one period per SYNC, stalls of this process included
         else:
             # The drive's own clock: whole loop steps up to now (at most MAX_CATCH_UP_S at once).
@@ -520,7 +591,8 @@ class SimulatedDrive:
         self.sync_count += 1
         # Latch the newest target: it is reached linearly over the next interpolation period.
         # Synchronous RPDO (transmission type 1): its values take effect at this SYNC.
-        self.torque_offset = self.pending_torque_offset if self.state == State.OPERATION_ENABLED else 0
+        if not (buffered and self.ip_buffer.carries_torque):
+            self.torque_offset = self.pending_torque_offset if self.state == State.OPERATION_ENABLED else 0
         if self.pending_target is not None and self.state == State.OPERATION_ENABLED:
             previous_target = self.segment_end
             self.segment_start = self.reference
@@ -562,13 +634,72 @@ class SimulatedDrive:
             slot = self.slot_time + slots * period
             self.slot_time = slot + SLOT_LOCK * (self.physics_time - slot)
         self.segment_elapsed = self.physics_time - self.slot_time
+        self._begin_segment(previous_target, period, window, slots)
+
+    def _run_buffered(self, now: float, period: float) -> None:
+        """Interpolated position mode: the loop runs up to `now` on the drive's clock, taking the next
+        record from the input buffer at each boundary of its slot grid (one per interpolation period,
+        whether a SYNC came or not: a SYNC or RPDO that is late or missing costs nothing while the
+        buffer holds records). The grid is locked to SYNC like a PLL: each SYNC moves it by SLOT_LOCK of
+        its offset from the nearest boundary. An empty buffer at a boundary (or a record that arrived
+        after it) is an underrun: the reference goes on as extrapolated_speed says (the last records'
+        motion for extrapolation_time, then the quick stop deceleration down to rest), and the next
+        record is the target of the slot it arrives for, as a CSP drive that extrapolates takes it."""
+        if self.lockstep:
+            self._integrate(period, period)
+            self._next_record(math.inf, period)
+            return
+        h = 1.0 / INTERNAL_RATE_HZ
+        if self.physics_time is None or now - self.physics_time > MAX_CATCH_UP_S:
+            self.physics_time = now - (period if self.physics_time is None else MAX_CATCH_UP_S)
+        if self.slot_time is None:
+            self.slot_time = now  # interpolation starts: the first boundary is the next SYNC (its record comes after this one)
+        while self.slot_time + period <= now + 1e-9:
+            boundary = self.slot_time + period
+            steps = max(0, math.ceil((boundary - self.physics_time) * INTERNAL_RATE_HZ - 1e-6))
+            self._integrate(steps * h, period, steps)
+            self.physics_time += steps * h
+            self.slot_time = boundary
+            self._next_record(boundary, period)
+        steps = max(0, int((now - self.physics_time) * INTERNAL_RATE_HZ + 1e-6))
+        self._integrate(steps * h, period, steps)
+        self.physics_time += steps * h
+        offset = now - self.slot_time
+        if offset > 0.5 * period:
+            offset -= period  # an early SYNC: the boundary ahead is its own
+        self.slot_time += SLOT_LOCK * offset
+
+    def _next_record(self, boundary: float, period: float) -> None:
+        record = self.ip_buffer.pop(boundary)
+        if record is None:
+            self.underrun_periods += 1
+            self._slots_without_record += 1
+            return
+        _, counts, torque = record
+        previous_target = self.segment_end
+        self.segment_end = self._direction * (counts - self._zero) / self._counts_per_rad
+        if torque is not None:
+            self.torque_offset = torque
+        slots = 1 + self._slots_without_record
+        self._slots_without_record = 0
+        if self.physics_time is not None and not self.lockstep:
+            self.segment_elapsed = self.physics_time - boundary
+        else:
+            self.segment_elapsed = 0.0
+        self._begin_segment(previous_target, period, self.extrapolation_time, slots)
+
+    def _begin_segment(self, previous_target: float, period: float, window: float, slots: int) -> None:
+        """The speed reference of the segment to segment_end, `slots` periods after the last target
+        (more than one: the periods between were bridged by extrapolated_speed)."""
         v0, a0 = self.planned_velocity, self.segment_acceleration
         expected, v_now = previous_target, v0
         if slots > 1:
             self.extrapolated_periods += slots - 1
             # Where the extrapolation (see extrapolated_speed) took the target sequence by now, and its
             # speed over the last period it bridged: integrated in the loop's steps (rare: after gaps only).
-            tau = min((slots - 1) * period, window)
+            # (an underrun in interpolated position mode: all of it, ramp-down included; a CSP drive past
+            # its window is quick-stopped by the master)
+            tau = (slots - 1) * period if self.ip_active else min((slots - 1) * period, window)
             h = 1.0 / INTERNAL_RATE_HZ
             n = max(1, round(tau / h))
             speeds = [self.extrapolated_speed(v0 + 0.5 * a0 * period, (i + 0.5) * tau / n, window) for i in range(n)]
@@ -632,7 +763,8 @@ class SimulatedDrive:
         quick_stop = self.state == State.QUICK_STOP_ACTIVE
         elapsed, segment_velocity, v = self.segment_elapsed, self.segment_velocity, self.quick_stop_velocity
         window = 0.0 if self.lockstep else self.extrapolation_time
-        horizon = period * (1.0 + JITTER_TOLERANCE) if window <= 0 else period
+        second_order = window > 0 or self.ip_active  # the speed reference (see below)
+        horizon = period * (1.0 + JITTER_TOLERANCE) if not second_order else period
         planned, acceleration = self.planned_velocity, self.segment_acceleration
         # With extrapolation the speed reference is second order: segment_velocity + acceleration (elapsed -
         # period / 2), continuous from segment to segment (a segment's speed is the targets' half a period
@@ -652,7 +784,7 @@ class SimulatedDrive:
                 # The segment's speed; a SYNC that comes late: extrapolated (see the module docstring),
                 # or without extrapolation bridged for up to half a period, after which the drive holds.
                 elapsed += h
-                if window <= 0:
+                if not second_order:
                     # no extrapolation: the segment's speed, then the drive holds
                     velocity_reference = segment_velocity if elapsed <= horizon else 0.0
                 elif elapsed <= period:

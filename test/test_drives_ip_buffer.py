@@ -1,0 +1,271 @@
+"""Interpolated position mode with an input buffer (issue 14): the simulated drive's object dictionary
+and buffer semantics checked against CiA 402's (0x6060/0x6061 mode 7, 0x60C0, 0x60C1, 0x60C4), and what
+the arm feels when SYNC periods are missed in a jerk phase: with records sent ahead nothing, while a CSP
+drive that extrapolates (test_drives_extrapolation.py's harness) cannot know the jerk's change.
+
+The drive-level cases feed one SimulatedDrive SYNCs and records at chosen times on its own clock (no bus,
+no threads): deterministic, nothing timed."""
+import math
+
+import numpy as np
+import pytest
+from canopen.objectdictionary import ODVariable
+from canopen.sdo import SdoAbortedError
+from test_drives_extrapolation import MOTOR, PERIOD, QUICK_STOP, enabled_drive, felt_acceleration, stream
+
+from par4_ros.drives import cia402, ip_buffer, sim_drive
+from par4_ros.drives.cia402 import State
+
+LEAD = 10  # periods the records go ahead (20 ms at 500 Hz)
+
+
+def _variable(drive, index, sub):
+    entry = drive.local.object_dictionary[index]
+    return entry if isinstance(entry, ODVariable) else entry[sub]
+
+
+def sdo_write(drive, index, sub, value):
+    """An SDO download as the drive's server takes it from the bus (access checked, the write callback,
+    then the store)."""
+    drive.local.set_data(index, sub, _variable(drive, index, sub).encode_raw(value), check_writable=True)
+
+
+def sdo_read(drive, index, sub):
+    return _variable(drive, index, sub).decode_raw(drive.local.get_data(index, sub, check_readable=True))
+
+
+def buffered_drive(plan, extrapolation_time=0.0, record_size=ip_buffer.RECORD_POSITION_TORQUE):
+    """An enabled drive switched to mode 7 the way the master does it: 0x6060 = 7, the buffer's
+    configuration by SDO, then controlword bit 4 (enable ip mode)."""
+    drive = enabled_drive(extrapolation_time, start=plan)
+    sdo_write(drive, cia402.MODES_OF_OPERATION, 0, cia402.MODE_IP)
+    sdo_write(drive, cia402.INTERPOLATION_SUB_MODE, 0, 0)
+    sdo_write(drive, cia402.INTERPOLATION_DATA_CONFIGURATION, ip_buffer.SUB_RECORD_SIZE, record_size)
+    sdo_write(drive, cia402.INTERPOLATION_DATA_CONFIGURATION, ip_buffer.SUB_CLEAR, 1)
+    drive.apply_controlword(cia402.CW_ENABLE_OPERATION | cia402.CW_ENABLE_IP)
+    assert drive.ip_active
+    return drive
+
+
+def torque_offset(drive, plan, when):
+    q, qd, qdd = plan(when - PERIOD / 2)  # the actuator model over the record's period, as the master does
+    torque = MOTOR.inertia * qdd + MOTOR.viscous_friction * qd - MOTOR.gravity_torque * math.cos(q)
+    return round(1000 * torque / drive._torque_scale)  # noqa: SLF001
+
+
+def buffered_stream(drive, plan, seconds, lead=LEAD, missed=(), jitter=()):
+    """A master feeding records ahead: after SYNC k, every record from the last one sent up to the one
+    the drive reaches at slot k + 2 + lead (slot j's record: the plan at j * PERIOD), none for a slot
+    already past (DriveMaster's rule). Missed SYNCs send nothing (the master's thread stalled)."""
+    jitter = dict(jitter)
+    now = [0.0]
+    drive.clock = lambda: now[0]
+    last = None
+    for k in range(1, int(seconds / PERIOD) + 1):
+        if k in missed:
+            continue
+        now[0] = k * PERIOD + jitter.get(k, 0.0)
+        drive.on_sync(now[0], lambda *_: None)
+        now[0] += 1e-5  # the RPDOs right after the SYNC
+        first = k + 2 if last is None else max(last + 1, k + 2)
+        for j in range(first, k + 3 + lead):
+            drive.pending_torque_offset = torque_offset(drive, plan, j * PERIOD)
+            drive._push_record(drive._counts(plan(j * PERIOD)[0]))  # noqa: SLF001
+        last = k + 2 + lead
+    return np.array(drive.samples[0]), np.array(drive.samples[1])
+
+
+def jerk_phases(t, jerk=15000.0, peak=100.0, hold=0.02):
+    """A joint in jerk-limited motion as in the Adept cycle (the tool's 20000 m/s^3 over 130 m/s^2):
+    the acceleration ramps at `jerk` to +peak, holds, ramps through zero to -peak, holds, and back;
+    repeated. (position, velocity, acceleration) by exact integration of the piecewise jerk."""
+    ramp = peak / jerk
+    # pieces of (duration, jerk): a period of 2 * (ramp + hold + ramp + hold) has zero mean acceleration
+    pieces = [(ramp, jerk), (hold, 0.0), (2 * ramp, -jerk), (hold, 0.0), (ramp, jerk)]
+    q, v, a, t = 0.6, 0.0, 0.0, float(t)
+    cycle = sum(d for d, _ in pieces)
+    # the velocity after one cycle is zero and the position grows by the cycle's drift: add it per cycle
+    drift_q = _cycle_drift(pieces)
+    n = math.floor(t / cycle)
+    q += n * drift_q
+    t -= n * cycle
+    for duration, j in pieces:
+        step = min(t, duration)
+        q += v * step + a * step ** 2 / 2 + j * step ** 3 / 6
+        v += a * step + j * step ** 2 / 2
+        a += j * step
+        t -= step
+        if t <= 0:
+            break
+    return q, v, a
+
+
+def _cycle_drift(pieces):
+    q = v = a = 0.0
+    for duration, j in pieces:
+        q += v * duration + a * duration ** 2 / 2 + j * duration ** 3 / 6
+        v += a * duration + j * duration ** 2 / 2
+        a += j * duration
+    return q
+
+
+# Where the acceleration turns from +100 to -100 in the third cycle (the ramp through zero, 13 ms):
+# missed SYNCs there leave a CSP drive to guess.
+_RAMP, _HOLD = 100.0 / 15000.0, 0.02
+RAMP_THROUGH_ZERO = 2 * (4 * _RAMP + 2 * _HOLD) + _RAMP + _HOLD
+
+
+def test_the_plan_is_continuous_and_jerk_limited():
+    t = np.arange(0.0, 0.4, 1e-4)
+    q, v, a = np.array([jerk_phases(x) for x in t]).T
+    assert np.max(np.abs(np.diff(a))) <= 15000.0 * 1e-4 + 1e-9
+    assert np.allclose(np.diff(q) / 1e-4, (v[1:] + v[:-1]) / 2, atol=1e-3)
+    assert abs(v[-1]) < 10 and np.max(np.abs(a)) == pytest.approx(100.0, rel=1e-6)
+
+
+# -- the object dictionary, from the standard -----------------------------------------------------
+def test_mode_7_is_accepted_and_shown_other_modes_refused():
+    drive = enabled_drive(0.0)
+    assert sdo_read(drive, cia402.SUPPORTED_DRIVE_MODES, 0) & cia402.SUPPORTED_IP  # 0x6502 bit 6
+    sdo_write(drive, cia402.MODES_OF_OPERATION, 0, cia402.MODE_IP)
+    assert drive.actual_values()[cia402.MODES_OF_OPERATION_DISPLAY] == cia402.MODE_IP
+    with pytest.raises(SdoAbortedError):
+        sdo_write(drive, cia402.MODES_OF_OPERATION, 0, 1)  # profile position: not simulated
+    assert drive.actual_values()[cia402.MODES_OF_OPERATION_DISPLAY] == cia402.MODE_IP
+
+
+def test_interpolation_data_configuration_subindices():
+    """0x60C4: :01 maximum size read-only; :02 actual size 1..:01; :03 FIFO (0) only; :04 the records
+    waiting (a write changes nothing); :05 record size in bytes; :06 0 clears and disables, 1 enables."""
+    drive = enabled_drive(0.0)
+    index = cia402.INTERPOLATION_DATA_CONFIGURATION
+    assert sdo_read(drive, index, 0) == 6
+    assert sdo_read(drive, index, ip_buffer.SUB_MAX_SIZE) == ip_buffer.MAX_BUFFER_SIZE
+    with pytest.raises(SdoAbortedError):
+        sdo_write(drive, index, ip_buffer.SUB_MAX_SIZE, 5)
+    for bad in (0, ip_buffer.MAX_BUFFER_SIZE + 1):
+        with pytest.raises(SdoAbortedError):
+            sdo_write(drive, index, ip_buffer.SUB_ACTUAL_SIZE, bad)
+    sdo_write(drive, index, ip_buffer.SUB_ACTUAL_SIZE, 3)
+    assert sdo_read(drive, index, ip_buffer.SUB_ACTUAL_SIZE) == 3
+    with pytest.raises(SdoAbortedError):
+        sdo_write(drive, index, ip_buffer.SUB_ORGANISATION, 1)  # ring buffer
+    sdo_write(drive, index, ip_buffer.SUB_ORGANISATION, 0)
+    with pytest.raises(SdoAbortedError):
+        sdo_write(drive, index, ip_buffer.SUB_RECORD_SIZE, 8)
+    sdo_write(drive, cia402.MODES_OF_OPERATION, 0, cia402.MODE_IP)
+    # access disabled (the power-on state): a record written is not taken
+    sdo_write(drive, cia402.INTERPOLATION_DATA_RECORD, 1, 1000)
+    assert sdo_read(drive, index, ip_buffer.SUB_POSITION) == 0
+    sdo_write(drive, index, ip_buffer.SUB_CLEAR, 1)
+    for value in (1000, 2000, 3000, 4000):  # the fourth overflows the actual size of 3
+        sdo_write(drive, cia402.INTERPOLATION_DATA_RECORD, 1, value)
+    assert sdo_read(drive, index, ip_buffer.SUB_POSITION) == 3 and drive.ip_buffer.overflows == 1
+    sdo_write(drive, index, ip_buffer.SUB_POSITION, 0)  # no effect
+    assert sdo_read(drive, index, ip_buffer.SUB_POSITION) == 3
+    sdo_write(drive, index, ip_buffer.SUB_CLEAR, 0)
+    assert sdo_read(drive, index, ip_buffer.SUB_POSITION) == 0
+    sdo_write(drive, cia402.INTERPOLATION_DATA_RECORD, 1, 1000)
+    assert sdo_read(drive, index, ip_buffer.SUB_POSITION) == 0  # access disabled again
+    with pytest.raises(SdoAbortedError):
+        sdo_write(drive, cia402.INTERPOLATION_SUB_MODE, 0, -1)  # linear (0) only
+
+
+def test_the_record_maps_into_an_rpdo_and_fills_the_fifo_in_order():
+    """RPDO1 = controlword, 0x60C1:01, torque offset: each RPDO appends one record (with its torque
+    offset, record size 6); the drive takes them one per interpolation period, oldest first."""
+    drive = buffered_drive(lambda t: (0.6, 0.0, 0.0))
+    drive.lockstep = True  # one slot per SYNC: the order alone
+    entries = ((cia402.CONTROLWORD, 16, 0), (cia402.INTERPOLATION_DATA_RECORD, 32, 1), (cia402.TORQUE_OFFSET, 16, 0))
+    sdo_write(drive, 0x1600, 0, 0)
+    for sub, (index, bits, object_sub) in enumerate(entries, 1):
+        sdo_write(drive, 0x1600, sub, (index << 16) | (object_sub << 8) | bits)
+    sdo_write(drive, 0x1600, 0, 3)
+    sdo_write(drive, 0x1400, 1, 0x201)
+    drive._build_pdo_layouts()  # noqa: SLF001 (NMT start does it)
+    positions = [drive._counts(0.6 + 0.001 * i) for i in range(5)]  # noqa: SLF001
+    for i, counts in enumerate(positions):
+        assert drive.on_rpdo(0x201, sim_drive.struct.pack("<Hih", 0x1F, counts, 10 * i))
+    assert len(drive.ip_buffer) == 5
+    for i, counts in enumerate(positions):
+        drive.on_sync((i + 1) * PERIOD, lambda *_: None)
+        assert drive._counts(drive.segment_end) == counts and drive.torque_offset == 10 * i  # noqa: SLF001
+    assert drive.statusword() & cia402.SW_IP_ACTIVE
+
+
+def test_quick_stop_fault_and_disable_clear_the_buffer():
+    """Records left when interpolation stops belonged to a motion that is over: a quick stop (its own
+    ramp, the records ignored), a fault, or leaving operation enabled drops them, and a restart starts
+    from an empty buffer (nothing old is played)."""
+    for stop in ("quick stop", "fault", "disable", "bit 4 cleared"):
+        drive = buffered_drive(lambda t: (0.6, 0.0, 0.0))
+        for i in range(8):
+            drive._push_record(drive._counts(0.6 + 0.01 * i))  # noqa: SLF001
+        assert len(drive.ip_buffer) == 8
+        if stop == "quick stop":
+            drive.apply_controlword(cia402.CW_QUICK_STOP)
+            assert drive.state == State.QUICK_STOP_ACTIVE
+        elif stop == "fault":
+            drive.inject_fault(0x5441, lambda *_: None)
+        elif stop == "disable":
+            drive.apply_controlword(cia402.CW_DISABLE_VOLTAGE)
+        else:
+            drive.apply_controlword(cia402.CW_ENABLE_OPERATION)
+        assert len(drive.ip_buffer) == 0 and not drive.ip_active, stop
+        assert not drive.statusword() & cia402.SW_IP_ACTIVE
+
+
+# -- what the arm feels -----------------------------------------------------------------------------
+BUFFERED_BASELINE = felt_acceleration(*buffered_stream(buffered_drive(jerk_phases), jerk_phases, 0.5))
+CSP_BASELINE = felt_acceleration(*stream(enabled_drive(0.02, start=jerk_phases), jerk_phases, 0.5))
+MISSES = {f"{n} period(s) at {label}": set(range(start, start + n))
+          for n in (1, 3, 6) for label, start in (("the ramp through zero", round(RAMP_THROUGH_ZERO / PERIOD) + 1),
+                                                  ("the ramp's end", round((RAMP_THROUGH_ZERO + 0.012) / PERIOD)))}
+
+
+def test_both_drives_feel_the_plan_without_a_miss():
+    assert 100.0 < BUFFERED_BASELINE < 1.1 * 100.0 and 100.0 < CSP_BASELINE < 1.1 * 100.0, (
+        BUFFERED_BASELINE, CSP_BASELINE)
+
+
+@pytest.mark.parametrize("missed", MISSES.values(), ids=MISSES.keys())
+def test_missed_periods_in_a_jerk_phase_cost_the_buffered_drive_nothing(missed):
+    drive = buffered_drive(jerk_phases)
+    felt = felt_acceleration(*buffered_stream(drive, jerk_phases, 0.5, missed=missed))
+    assert felt <= 1.1 * 100.0, felt
+    assert drive.underrun_periods == 0
+
+
+def test_the_csp_extrapolation_cannot_know_the_jerk_phase():
+    """The same misses to a CSP drive that extrapolates: at least one exceeds 1.1 x the plan (the figure's
+    goal), which is what the buffer is for."""
+    felt = {name: felt_acceleration(*stream(enabled_drive(0.02, start=jerk_phases), jerk_phases, 0.5,
+                                            missed=missed)) for name, missed in MISSES.items()}
+    assert max(felt.values()) > 1.1 * 100.0, felt
+
+
+def constant_speed(t):
+    return 0.3 + 2.0 * t, 2.0, 0.0
+
+
+def test_an_underrun_extrapolates_then_ramps_down_never_holds():
+    """The records stop (a stall longer than the lead): after the last record the drive goes on at the
+    records' speed for extrapolation_time, then slows down on the quick stop deceleration to rest; when
+    records come again they are taken for the slots they arrive for."""
+    drive = buffered_drive(constant_speed, extrapolation_time=0.01)
+    last = 200
+    buffered_stream(drive, constant_speed, last * PERIOD)
+    waiting = len(drive.ip_buffer)
+    assert waiting == LEAD + 1
+    drive.clock = lambda: math.inf  # nothing arrives any more
+    drive.on_sync(last * PERIOD + 0.1, lambda *_: None)
+    times, q = np.array(drive.samples[0]), np.array(drive.samples[1])
+    gap = times > last * PERIOD
+    speed = np.diff(q[gap]) / np.diff(times[gap])
+    t_gap = times[gap][1:] - last * PERIOD
+    assert drive.underrun_periods >= 50 - waiting - 1
+    # the records still there, then 10 ms of extrapolation: on at speed
+    assert np.all(speed[t_gap < (waiting + 4) * PERIOD] > 1.9), speed[:40]
+    assert abs(speed[-1]) < 0.05  # then at rest
+    deceleration = -np.diff(speed) / np.diff(times[gap])[1:]
+    assert np.max(deceleration) < 1.3 * QUICK_STOP, np.max(deceleration)
