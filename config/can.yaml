@@ -37,6 +37,13 @@
                                 # and a longer stall mid-motion quick-stops. 0 (the safe default for a drive
                                 # not checked: it holds) = the stream pauses. The simulated drives do what it
                                 # says, off lock-step (README "What a drive gets on a missed period")
+    drive_mode: csp             # csp: cyclic synchronous position (mode 8), one target per SYNC; ip_buffered:
+                                # interpolated position mode (7) with its input buffer (0x60C4), setpoints sent
+                                # ip_buffer_lead ahead so a missed SYNC period costs nothing while it holds
+                                # records (your drive's manual: mode 7, a FIFO of >= lead + 3 records, and for
+                                # feed-forward a record of position and torque offset). csp until it is checked
+    ip_buffer_lead: 0.02        # s [one period, 0.04] the setpoints go ahead in ip_buffered (below the
+                                # runner's 50 ms stop lead: a stop planned later than the records sent is refused)
     # -- a real bus (see README, can_bridge: "A real bus") --------------------------------------
     nmt_broadcast: false        # false: NMT commands addressed to each of our drives (a shared bus keeps
                                 # its other devices); true: to node 0, every device on the bus

@@ -11,9 +11,14 @@ import numpy as np
 import pytest
 from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError
+from drives_fixtures import MODEL, bridge, quintic_move, wait_until
 from test_drives_extrapolation import MOTOR, PERIOD, QUICK_STOP, enabled_drive, felt_acceleration, stream
 
-from par4_ros.drives import cia402, ip_buffer, sim_drive
+from par4_ros.codes import Code
+from par4_ros.config import ConfigError
+from par4_ros.drives import cia402, factory, ip_buffer, sim_drive
+from par4_ros.drives.buffered_stream import BUFFER_MARGIN
+from par4_ros.drives.master import BridgeConfig
 from par4_ros.drives.cia402 import State
 
 LEAD = 10  # periods the records go ahead (20 ms at 500 Hz)
@@ -137,7 +142,8 @@ def test_mode_7_is_accepted_and_shown_other_modes_refused():
 def test_interpolation_data_configuration_subindices():
     """0x60C4: :01 maximum size read-only; :02 actual size 1..:01; :03 FIFO (0) only; :04 the records
     waiting (a write changes nothing); :05 record size in bytes; :06 0 clears and disables, 1 enables."""
-    drive = enabled_drive(0.0)
+    drive = buffered_drive(lambda t: (0.6, 0.0, 0.0))
+    sdo_write(drive, cia402.INTERPOLATION_DATA_CONFIGURATION, ip_buffer.SUB_CLEAR, 0)
     index = cia402.INTERPOLATION_DATA_CONFIGURATION
     assert sdo_read(drive, index, 0) == 6
     assert sdo_read(drive, index, ip_buffer.SUB_MAX_SIZE) == ip_buffer.MAX_BUFFER_SIZE
@@ -153,7 +159,6 @@ def test_interpolation_data_configuration_subindices():
     sdo_write(drive, index, ip_buffer.SUB_ORGANISATION, 0)
     with pytest.raises(SdoAbortedError):
         sdo_write(drive, index, ip_buffer.SUB_RECORD_SIZE, 8)
-    sdo_write(drive, cia402.MODES_OF_OPERATION, 0, cia402.MODE_IP)
     # access disabled (the power-on state): a record written is not taken
     sdo_write(drive, cia402.INTERPOLATION_DATA_RECORD, 1, 1000)
     assert sdo_read(drive, index, ip_buffer.SUB_POSITION) == 0
@@ -269,3 +274,111 @@ def test_an_underrun_extrapolates_then_ramps_down_never_holds():
     assert abs(speed[-1]) < 0.05  # then at rest
     deceleration = -np.diff(speed) / np.diff(times[gap])[1:]
     assert np.max(deceleration) < 1.3 * QUICK_STOP, np.max(deceleration)
+
+
+# -- the master feeding the buffers ------------------------------------------------------------------
+def test_drive_mode_and_lead_are_validated_in_one_line():
+    params = factory.default_parameters()
+    assert params["drive_mode"] == "csp"  # a drive whose manual was not checked gets what it got before
+    for overrides, wording in (({"drive_mode": "ip"}, "drive_mode: expected one of csp, ip_buffered"),
+                               ({"drive_mode": "ip_buffered", "ip_buffer_lead": 0.0}, "ip_buffer_lead: 0.0 s is 0 sync"),
+                               ({"drive_mode": "ip_buffered", "ip_buffer_lead": 0.04, "sync_period": 0.0005},
+                                "is 80 sync periods, expected 1..61"),
+                               ({"drive_mode": "ip_buffered", "ip_buffer_lead": 0.5}, "ip_buffer_lead")):
+        with pytest.raises(ConfigError) as error:
+            BridgeConfig.from_parameters(dict(params, **overrides))
+        assert wording in str(error.value) and "\n" not in str(error.value), str(error.value)
+    master, sims, _ = factory.build(dict(params, drive_mode="ip_buffered"), MODEL)
+    assert master.buffer_lead_periods == 0  # lock-step drives take one record per SYNC: none ahead
+    master, sims, _ = factory.build(dict(params, drive_mode="ip_buffered", sim=dict(params["sim"], lockstep=False)),
+                                    MODEL)
+    assert master.buffer_lead_periods == round(params["ip_buffer_lead"] / params["sync_period"]) == 10
+
+
+BUFFERED = dict(drive_mode="ip_buffered", sim_lockstep=False, extrapolation_time=0.01)
+
+
+def _drives(master, sims):
+    return [sims.drives[node] for node in master.config.node_ids]
+
+
+def test_boot_sets_mode_7_and_the_input_buffer_and_streaming_fills_it_to_the_lead():
+    with bridge(enable=True, **BUFFERED) as (master, sims):
+        lead = master.buffer_lead_periods
+        for drive in _drives(master, sims):
+            assert drive.mode == cia402.MODE_IP and drive.ip_active
+            assert drive.ip_buffer.actual_size == lead + BUFFER_MARGIN
+            assert drive.ip_buffer.record_size == ip_buffer.RECORD_POSITION_TORQUE and drive.ip_buffer.enabled
+        # (read under the master's lock: the SYNC thread's send and the drives' pop happen under it)
+        assert wait_until(lambda: all(lead <= len(d.ip_buffer) <= lead + 2 for d in _drives(master, sims)))
+        assert all(d.ip_buffer.overflows == 0 for d in _drives(master, sims))
+        assert not master.faults
+
+
+def _fast_move(master, duration=0.25):
+    t, p, v, a = quintic_move(master.commanded.copy(), [0.4, -0.3, 0.35, -0.3], duration)  # 3 rad/s peak
+    code, message = master.submit_trajectory(t, p, v, a)
+    assert code == Code.SUCCESS, message
+    return p[-1]
+
+
+def test_a_move_plays_through_the_buffers_to_its_end():
+    with bridge(enable=True, **BUFFERED) as (master, sims):
+        clamped = master.stats.clamped_setpoints
+        end = _fast_move(master)
+        assert wait_until(lambda: np.allclose([d.q for d in _drives(master, sims)], end, atol=2e-3), timeout=3.0)
+        assert not master.faults and master.stats.clamped_setpoints == clamped
+        assert all(d.underrun_periods == 0 or d.ip_buffer.overflows == 0 for d in _drives(master, sims))
+
+
+def test_missed_periods_up_to_the_lead_cost_nothing_beyond_it_quick_stop():
+    with bridge(enable=True, **BUFFERED) as (master, _):
+        _fast_move(master, duration=2.0)
+        with master.lock:
+            delay, paused = master.player.stream_delay, master.stats.playback_delay
+            assert master._missed(master.buffer_lead_periods, master.clock()) is False  # noqa: SLF001
+            assert (master.player.stream_delay, master.stats.playback_delay) == (delay, paused)  # no pause
+            assert master.stats.buffered_periods == master.buffer_lead_periods and not master.faults
+            assert master._missed(master.buffer_lead_periods + master.extrapolation_periods + 1,  # noqa: SLF001
+                                  master.clock()) is False
+        assert any("beyond the drives' buffer" in cause for cause in master.faults), master.faults
+
+
+def test_halt_clears_the_drives_buffers():
+    with bridge(enable=True, **BUFFERED) as (master, sims):
+        _fast_move(master, duration=2.0)
+        assert wait_until(lambda: all(len(d.ip_buffer) >= master.buffer_lead_periods for d in _drives(master, sims)))
+        ok, message = master.halt()
+        assert ok, message
+        assert wait_until(lambda: all(not d.ip_active and len(d.ip_buffer) == 0 for d in _drives(master, sims)))
+
+
+def test_a_replacement_starts_after_the_records_already_sent():
+    """A stop replacing a stream mid-motion: starting after the newest record sent, it plays from its
+    start (the records before stand, every record through the step limit); starting earlier it is
+    late, starts after them, and where the old trajectory is by then is not its start: refused."""
+    with bridge(enable=True, **BUFFERED) as (master, sims):
+        _fast_move(master, duration=0.5)
+        old = master.player.expected_at(master.clock() + 1.0)
+        assert wait_until(lambda: master.clock() > old.start_time + 0.2)
+        lead = master.record_lead
+        early = master.clock() + 0.002
+        p = old.evaluate(early - old.start_time)[0]
+        code, message = master.submit_trajectory([0.0, 0.3], [p, p], start_time=early)
+        assert code == Code.JOINT_LIMITS and "from the commanded position" in message, (code, message)
+        assert not master.faults
+        # planned from the old trajectory's state after its newest record: a jerk-free stop of it
+        start = master.clock() + lead + 0.02
+        tau = start - old.start_time
+        q0, v0, _ = old.evaluate(tau)
+        stop = 0.1
+        times = np.linspace(0.0, stop, 51)
+        s = times / stop
+        positions = q0 + v0 * stop * (s - s ** 3 + s ** 4 / 2)[:, None]  # v0 -> 0 at zero end acceleration
+        velocities = v0 * (1 - 3 * s ** 2 + 2 * s ** 3)[:, None]
+        clamped = master.stats.clamped_setpoints
+        code, message = master.submit_trajectory(times, positions, velocities, start_time=start)
+        assert code == Code.SUCCESS and message == "", message
+        assert wait_until(lambda: np.allclose([d.q for d in _drives(master, sims)], positions[-1], atol=2e-3),
+                          timeout=3.0)
+        assert master.stats.clamped_setpoints == clamped and not master.faults

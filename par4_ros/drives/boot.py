@@ -12,7 +12,8 @@ from typing import Optional
 import can
 
 from ..config import ConfigError
-from . import cia402
+from . import cia402, ip_buffer
+from .buffered_stream import BUFFER_MARGIN
 from .drive_setup import NotInEds
 from .gripper import BIT_MASK_SUB, DIGITAL_OUTPUTS, PHYSICAL_OUTPUTS_SUB, RPDO_COB_BASE, RPDO_NUMBER
 from .sdo import SdoError
@@ -23,6 +24,8 @@ PDO_COUNT = 4  # RPDOs and TPDOs a CiA 402 drive has at least; the bridge uses R
 TPDO_NO_RTR = 0x40000000  # COB-ID bit 30: no remote request (drives without RTR refuse bit 30 = 0)
 PDO_INVALID = 0x80000000  # COB-ID bit 31
 RPDO_MAPPING = ((cia402.CONTROLWORD, 16), (cia402.TARGET_POSITION, 32), (cia402.TORQUE_OFFSET, 16))
+# ip_buffered: the same frame with the interpolation data record's x1 (0x60C1:01) for the target
+RPDO_RECORD_MAPPING = ((cia402.CONTROLWORD, 16), (cia402.INTERPOLATION_DATA_RECORD, 32, 1), (cia402.TORQUE_OFFSET, 16))
 TPDO_MAPPINGS = (((cia402.STATUSWORD, 16), (cia402.POSITION_ACTUAL, 32), (cia402.TORQUE_ACTUAL, 16)),
                  ((cia402.VELOCITY_ACTUAL, 32), (cia402.MODES_OF_OPERATION_DISPLAY, 8)))
 
@@ -225,11 +228,16 @@ class BootMixin:
         if modes is not None and not modes & cia402.SUPPORTED_CSP:
             raise BootError(f"the drive does not support cyclic synchronous position mode (0x6502 = 0x{modes:08X}, "
                             f"bit 7 = 0); the bridge needs CSP (mode 8)")
+        if self.buffered and modes is not None and not modes & cia402.SUPPORTED_IP:
+            raise BootError(f"the drive does not support interpolated position mode (0x6502 = 0x{modes:08X}, "
+                            f"bit 6 = 0): set drive_mode: csp")
         value, exponent = _interpolation_period_code(config.sync_period)
-        write(cia402.MODES_OF_OPERATION, 0, "<b", cia402.MODE_CSP)
-        self._confirm_mode(drive, cia402.MODE_CSP)
+        write(cia402.MODES_OF_OPERATION, 0, "<b", self.operating_mode)
+        self._confirm_mode(drive, self.operating_mode)
         write(cia402.INTERPOLATION_PERIOD, 1, "<B", value)
         write(cia402.INTERPOLATION_PERIOD, 2, "<b", exponent)
+        if self.buffered:
+            self._configure_input_buffer(drive, write, read)
         write(cia402.QUICK_STOP_OPTION, 0, "<h", config.quick_stop_option)
         counts_per_rad = float(self.scaling.counts_per_radian[k])
         write(cia402.QUICK_STOP_DECELERATION, 0, "<I", min(int(config.quick_stop_deceleration * counts_per_rad), 2**32 - 1))
@@ -263,6 +271,27 @@ class BootMixin:
             drive.position = self._to_position(k, position)
             drive.sample_time = self.clock()  # the SDO answer just came: measured about now
 
+    def _configure_input_buffer(self, drive: DriveStatus, write, read) -> None:
+        """Interpolated position mode's input buffer (0x60C4, see buffered_stream.py): linear
+        interpolation, a FIFO deep enough for the lead, records of the position and (with feed-forward)
+        the torque offset of their own period, cleared, then access enabled."""
+        configuration = cia402.INTERPOLATION_DATA_CONFIGURATION
+        depth = round(self.config.ip_buffer_lead / self.config.sync_period) + BUFFER_MARGIN
+        maximum = read(configuration, ip_buffer.SUB_MAX_SIZE, "<I")
+        if maximum < depth:
+            raise BootError(f"interpolation buffer 0x60C4:01 holds {maximum} records, ip_buffer_lead needs {depth}")
+        write(cia402.INTERPOLATION_SUB_MODE, 0, "<h", 0)
+        write(configuration, ip_buffer.SUB_ACTUAL_SIZE, "<I", depth)
+        write(configuration, ip_buffer.SUB_ORGANISATION, "<B", ip_buffer.FIFO)
+        record = ip_buffer.RECORD_POSITION if self.config.feedforward == "none" else ip_buffer.RECORD_POSITION_TORQUE
+        try:
+            write(configuration, ip_buffer.SUB_RECORD_SIZE, "<B", record)
+        except SdoError as error:
+            raise BootError(f"0x60C4:05 = {record} (a record of position and torque offset) refused ({error}): "
+                            f"set feedforward: none for records of the position only") from None
+        write(configuration, ip_buffer.SUB_CLEAR, "<B", 0)
+        write(configuration, ip_buffer.SUB_CLEAR, "<B", 1)
+
     def _configure_gripper_output(self, drive: DriveStatus, write, read) -> None:
         """The gripper's drive: 0x60FE must exist; its bit enabled in the bit mask 0x60FE:02 (if
         write_mask; the other bits as the drive has them); the output's present state taken from
@@ -291,7 +320,7 @@ class BootMixin:
         """RPDO1 and TPDO1/2 (CiA 301 procedure: invalid, transmission type, mapping, valid), RPDO2 with
         0x60FE:01 on the gripper's drive; every other PDO disabled. TPDO COB-IDs with bit 30 set (no RTR)."""
         node, config = drive.node_id, self.config
-        rpdos = ((0x1400, 0x1600, 0x200, RPDO_MAPPING, 0),)
+        rpdos = ((0x1400, 0x1600, 0x200, RPDO_RECORD_MAPPING if self.buffered else RPDO_MAPPING, 0),)
         gripper_drive = self.gripper.enabled and self.drives.index(drive) == self.gripper.joint
         if gripper_drive:
             rpdos += ((0x1400 + RPDO_NUMBER, 0x1600 + RPDO_NUMBER, RPDO_COB_BASE,

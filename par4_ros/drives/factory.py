@@ -172,6 +172,7 @@ def build(params: Mapping[str, Any], model: Par4Model, par4_params=None, simulat
                          gripper=gripper)
     if sims is not None and lockstep:
         master.extrapolation_periods = 0  # lock-step drives pause with this process: the stream pauses too
+        master.buffer_lead_periods = 0    # ... and take one record per SYNC: none ahead (buffered_stream.py)
     master.calibration_pose = calibration_pose(drives, model)
     master.calibrated = offsets is not None
     if config.feedforward == "full":

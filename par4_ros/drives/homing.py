@@ -129,7 +129,7 @@ class HomingMixin:
         while self.clock() < deadline and any(self.drives[k].state == State.OPERATION_ENABLED for k in joints):
             time.sleep(0.005)
         try:
-            self._switch_mode(joints, cia402.MODE_CSP)
+            self._switch_mode(joints, self.operating_mode)
         except Exception as error:  # SdoError, BootError: said in the answer
             return False, f"homing {names}: {message}; switching back to CSP failed: {error}"
         if ok:

@@ -47,10 +47,11 @@ import numpy as np
 
 from ..config import ConfigError, config_path, load_parameters, typed_value, _SOURCE_CONFIG
 from ..model import Par4Model
-from . import cia402, emcy, loopback
+from . import cia402, emcy, ip_buffer, loopback
 from .cia402 import State
 from .status import BootError, DriveStatus, LoopStats, Measurement, Mode  # noqa: F401
 from .boot import NMT_STOP, BootMixin, _interpolation_period_code
+from .buffered_stream import BUFFER_MARGIN, BufferedStreamMixin
 from .drive_setup import DriveSetup
 from .gripper import GripperOutputConfig, SwitchSchedule
 from .homing import HomingMixin
@@ -69,6 +70,7 @@ NMT_STATES = {0x00: "BOOTUP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-O
 TPDO1_FORMAT = struct.Struct("<Hih")  # statusword, position actual, torque actual
 TPDO2_FORMAT = struct.Struct("<ib")   # velocity actual, modes of operation display
 FEEDFORWARD_MODES = ("none", "actuator", "full")
+DRIVE_MODES = ("csp", "ip_buffered")
 INTERFACES = ("virtual", "socketcan", "pcan", "kvaser", "slcan", "ixxat", "vector", "socketcand", "gs_usb",
               loopback.INTERFACE)
 BUS_STATES = {can.BusState.ACTIVE: "ACTIVE", can.BusState.PASSIVE: "PASSIVE", can.BusState.ERROR: "BUS_OFF"}
@@ -120,6 +122,11 @@ class BridgeConfig:
     # the stream then follows the bus clock through up to that many missed periods; 0 = the drives hold,
     # the stream pauses (and with lock-step simulated drives it always pauses: factory.build).
     extrapolation_time: float = 0.0
+    # What the drives run: csp (cyclic synchronous position, one target per SYNC) or ip_buffered
+    # (interpolated position mode 7 with its input buffer 0x60C4: records sent ip_buffer_lead ahead, so
+    # a missed SYNC period costs nothing while the buffer holds records; buffered_stream.py).
+    drive_mode: str = "csp"
+    ip_buffer_lead: float = 0.02  # s the records go ahead of the drives (ip_buffered)
 
     # (lo, hi) ranges, also used for the ROS parameter descriptors.
     RANGES = {
@@ -131,7 +138,7 @@ class BridgeConfig:
         "master_node_id": (1, 127), "master_heartbeat_period": (0.0, 1.0), "master_heartbeat_timeout": (0.002, 10.0),
         "rpdo_timeout": (0.0, 10.0), "abort_connection_option": (0, 3), "quick_stop_option": (0, 8),
         "drive_limit_margin": (0.0, 0.5), "mode_switch_timeout": (0.01, 10.0), "homing_timeout": (0.1, 600.0),
-        "extrapolation_time": (0.0, 0.1),
+        "extrapolation_time": (0.0, 0.1), "ip_buffer_lead": (0.0, 0.04),
     }
 
     @classmethod
@@ -175,6 +182,12 @@ class BridgeConfig:
             raise ConfigError(f"trace_file: '{config.trace_file}' must end in .log (candump), .asc or .blf")
         if config.busy_wait >= config.sync_period:
             raise ConfigError("busy_wait: must be shorter than sync_period")
+        if config.drive_mode not in DRIVE_MODES:
+            raise ConfigError(f"drive_mode: expected one of {', '.join(DRIVE_MODES)}, got '{config.drive_mode}'")
+        lead = round(config.ip_buffer_lead / config.sync_period)
+        if config.drive_mode == "ip_buffered" and not 1 <= lead <= ip_buffer.MAX_BUFFER_SIZE - BUFFER_MARGIN:
+            raise ConfigError(f"ip_buffer_lead: {config.ip_buffer_lead} s is {lead} sync periods, expected 1.."
+                              f"{ip_buffer.MAX_BUFFER_SIZE - BUFFER_MARGIN}")
         if _interpolation_period_code(config.sync_period) is None:
             raise ConfigError(f"sync_period: {config.sync_period} s is not expressible as n * 10^-k s (n <= 255)")
         return config
@@ -205,7 +218,7 @@ class ActuatorTorqueModel:
         return self.inertia * qdd + self.viscous_friction * qd - self.gravity_torque * np.cos(q)
 
 
-class DriveMaster(BootMixin, HomingMixin, StreamingMixin, SupervisionMixin):
+class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, SupervisionMixin):
     """Boot, configure and stream four CiA 402 drives; see the module docstring."""
 
     def __init__(self, config: BridgeConfig, scaling: JointScaling, model: Par4Model,
@@ -276,6 +289,11 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, SupervisionMixin):
         # Missed periods the drives bridge by extrapolation (streaming._sync_loop); 0: the stream pauses.
         self.extrapolation_periods = int(config.extrapolation_time / config.sync_period + 1e-9)
         self._step_periods = 1  # periods the next setpoint's step limit spans (more after bridged periods)
+        # ip_buffered: periods the records go ahead (0 with lock-step drives: factory.build), the newest
+        # record's time and the records sent (buffered_stream.py)
+        self.buffer_lead_periods = round(config.ip_buffer_lead / config.sync_period) if self.buffered else 0
+        self._record_time: Optional[float] = None
+        self._records: collections.deque = collections.deque(maxlen=ip_buffer.MAX_BUFFER_SIZE + 8)
         self._gap_tick = -1     # the first SYNC after bridged missed periods (streaming._missed)
         self._last_sent_counts: Optional[np.ndarray] = None
         self._playing: Optional[JointTrajectory] = None
@@ -358,10 +376,10 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, SupervisionMixin):
             if self.mode == Mode.HOMING:
                 return False, "homing in progress"
             wrong = [f"drive {d.node_id} ({d.joint_name}) shows mode {d.mode_display} in 0x6061"
-                     for d in self.drives if d.mode_display != cia402.MODE_CSP]
+                     for d in self.drives if d.mode_display != self.operating_mode]
             if wrong:
-                return False, ("not enabled: " + "; ".join(wrong) + f"; the bridge needs {cia402.MODE_CSP} "
-                               "(cyclic synchronous position)")
+                return False, ("not enabled: " + "; ".join(wrong) + f"; the bridge needs {self.operating_mode} "
+                               f"({cia402.MODE_NAMES[self.operating_mode]})")
             if self.mode != Mode.ENABLED:
                 self.player.clear()
                 self._enabled_all = False

@@ -522,8 +522,9 @@ class SimulatedDrive:
 
     def _push_record(self, counts: int) -> None:
         """A record (0x60C1:01, with the torque offset of the same RPDO if 0x60C4:05 says so) into the
-        input buffer, stamped with its arrival on the drive's clock."""
-        if self.mode == cia402.MODE_IP:
+        input buffer, stamped with its arrival on the drive's clock. While ip mode is inactive records are
+        not kept (interpolation starts from an empty buffer; the master streams while enabling too)."""
+        if self.ip_active:
             self.ip_buffer.push(-math.inf if self.lockstep else self.clock(), counts, self.pending_torque_offset)
 
     def inject_fault(self, code: int, send: Callable[[int, bytes], None]) -> None:

@@ -76,6 +76,7 @@ class LoopStats:
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=10_000))
     playback_delay: float = 0.0  # s the trajectory clock was paused for missed periods
     extrapolated_periods: int = 0  # missed periods the drives bridged (the stream followed the bus clock)
+    buffered_periods: int = 0      # missed periods mid-motion the drives' input buffers covered (ip_buffered)
     stalls: collections.deque = field(default_factory=lambda: collections.deque(maxlen=10_000))  # s late, >= 1 period
 
 

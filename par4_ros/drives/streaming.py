@@ -44,10 +44,13 @@ class StreamingMixin:
         stamp = start_time
         if start_time is not None:
             start_time = self.player.stream_start_time(start_time, now)  # provisional, see below
+        # The first time no target was sent for yet: now, or after the records already in the drives'
+        # buffers (ip_buffered: a trajectory starting earlier is late, see buffered_stream.py).
+        lead = self.record_lead
         try:
-            late = start_time is not None and start_time < now
+            late = start_time is not None and start_time < now + lead
             trajectory = JointTrajectory(times, positions, velocities, accelerations,
-                                         start_time=now if start_time is None or late else start_time,
+                                         start_time=now + lead if start_time is None or late else start_time,
                                          received_time=received, late=late, source=source)
             if trajectory.positions.shape[1] != len(self.drives):
                 raise TrajectoryError(Code.INVALID_INPUT, f"trajectory: {trajectory.positions.shape[1]} joints, "
@@ -65,8 +68,8 @@ class StreamingMixin:
                     # (missed periods) while the trajectory was being checked; it shifts under this lock.
                     now = self.clock()
                     start_time = self.player.stream_start_time(stamp, now)
-                    late = start_time < now
-                    trajectory.start_time, trajectory.late = (now if late else start_time), late
+                    late = start_time < now + lead
+                    trajectory.start_time, trajectory.late = (now + lead if late else start_time), late
                 unhomed = self.unhomed_joints()
                 if self.config.require_homing and unhomed:
                     raise TrajectoryError(Code.NOT_HOMED, f"joint(s) {', '.join(unhomed)} not homed or calibrated "
@@ -230,6 +233,8 @@ class StreamingMixin:
         the trajectory clock pauses for the missed periods, the drives get the planned setpoint sequence
         late instead of a catch-up jump; under the lock, so a trajectory being submitted joins the
         stream on the same (shifted) clock. True if the drives bridged the periods (see _send_catch_up)."""
+        if self.buffer_lead_periods > 0:
+            return self._missed_buffered(skipped, deadline)  # records ahead in the drives (buffered_stream.py)
         period = self.config.sync_period
         moving = self.mode == Mode.ENABLED and self.player.continuing(deadline)
         if self.extrapolation_periods > 0 and moving:
@@ -315,8 +320,15 @@ class StreamingMixin:
                 pass  # the next SYNC reports a bus that does not send
         with self.lock:
             self._update_enable_state()
-            controlwords, targets, torques, trajectory = self._setpoints(evaluation_time)
-        counts, failed = self._send_setpoints(controlwords, targets, torques)
+            if self.buffered:
+                records, trajectory = self._buffered_setpoints(evaluation_time)  # (buffered_stream.py)
+            else:
+                *record, trajectory = self._setpoints(evaluation_time)
+                records = (record,)
+        failed = None
+        for controlwords, targets, torques in records:
+            counts, error = self._send_setpoints(controlwords, targets, torques)
+            failed = error or failed
         if self.gripper.enabled:
             # The gripper's output as it must be at the next SYNC (a synchronous RPDO takes effect then).
             next_sync = (scheduled if scheduled is not None else stamp) + self.config.sync_period

@@ -64,9 +64,9 @@ class SupervisionMixin:
             if self.mode == Mode.ENABLED and self._enabled_all and drive.state == State.OPERATION_ENABLED \
                     and drive.tpdo_tick > self._enable_tick + 1 and drive.mode_tick == drive.tpdo_tick \
                     and not for_reset:
-                if drive.mode_display != cia402.MODE_CSP:
+                if drive.mode_display != self.operating_mode:
                     causes.append(f"{name}: modes of operation display 0x6061 = {drive.mode_display}, not "
-                                  f"{cia402.MODE_CSP} (CSP) while streaming")
+                                  f"{self.operating_mode} ({cia402.MODE_NAMES[self.operating_mode]}) while streaming")
                 elif not drive.statusword & cia402.SW_FOLLOWS_COMMAND:
                     causes.append(f"{name}: statusword bit 12 = 0 (0x{drive.statusword:04X}): the drive ignores "
                                   f"the target position")
