@@ -398,18 +398,20 @@ WALLCLOCK_EXTRAPOLATION = 0.02  # s: the simulated drives' extrapolation in the 
 
 
 def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrapolation: float | None = None,
-                       twin: bool = True) -> dict:
+                       twin: bool = True, drive_mode: str = "csp") -> dict:
     """The layout of issue 14: master and simulated drives (physics on the wall clock: sim.lockstep
     false) in the bus process, this process in the node's part, streaming `seconds` of Adept cycles
     (adept_plan). Halfway, this process is stopped for `stall` s (SIGSTOP): the periods the bus misses
     meanwhile are can_node_stall_missed. The arms are recorded on the drives' own clocks (every 1 ms)
     for the peak tool acceleration and jerk they feel against the plan's. extrapolation: the
-    extrapolation_time (None: can.yaml's; 0: the drives hold and the stream pauses, as before)."""
+    extrapolation_time (None: can.yaml's; 0: the drives hold and the stream pauses, as before).
+    drive_mode: csp, or ip_buffered (interpolated position mode, can.yaml's ip_buffer_lead ahead)."""
     from ..drives.bus_client import BusClient
 
     params = _stream_parameters(period, "process", lockstep=False)
     if extrapolation is not None:
         params["extrapolation_time"] = extrapolation
+    params["drive_mode"] = drive_mode
     model = Par4Model.load()
     bus = BusClient(params)
     try:
@@ -443,7 +445,8 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         samples = bus.sims.arm_samples()
         bus.sims.record_arms(False)
         faults = bus.faults
-        extrapolated = bus.stats.extrapolated_periods - start.extrapolated_periods
+        extrapolated = end.extrapolated_periods - start.extrapolated_periods
+        buffered = end.buffered_periods - start.buffered_periods
         stalls = list(end.stalls)[len(start.stalls):]
     finally:
         bus.close()
@@ -463,7 +466,8 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
             "stall_ticks": after.ticks - before.ticks, "accel_planned": info["peaks"]["acceleration"],
             "jerk_planned": info["peaks"]["jerk"], "accel_felt": felt, "jerk_felt": felt_jerk,
             "accel_planned_estimated": planned_est, "jerk_planned_estimated": planned_jerk_est,
-            "accel_peak_at": when - began, "extrapolated": extrapolated, "cycles": info["count"],
+            "accel_peak_at": when - began, "extrapolated": extrapolated, "buffered": buffered,
+            "drive_mode": drive_mode, "lead_ms": params.get("ip_buffer_lead", 0.0) * 1e3, "cycles": info["count"],
             "cycle_s": info["duration"], "limits": info["limits"]}
 
 
@@ -562,8 +566,9 @@ def _floor_text(floor: dict | None) -> str:
     return "n/a (no C compiler)" if floor is None else f"{floor['missed']} missed, p99 {floor['p99_ms']:.3f} ms"
 
 
-def wallclock_figures(result: dict, held: dict, seconds: float) -> list[Figure]:
-    """can_wallclock_peak_accel_ratio (and _jerk_ratio, _held_accel_ratio): what the arms felt."""
+def wallclock_figures(result: dict, csp: dict, held: dict, seconds: float) -> list[Figure]:
+    """can_wallclock_peak_accel_ratio (and _jerk_ratio, _csp_ and _held_peak_accel_ratio): what the arms
+    felt with buffered setpoints (result), with CSP drives that extrapolate (csp) and that hold (held)."""
     def ratio(r, key):
         return r[f"{key}_felt"] / r[f"{key}_planned"] if r[f"{key}_planned"] > 0 else math.nan
 
@@ -578,12 +583,16 @@ def wallclock_figures(result: dict, held: dict, seconds: float) -> list[Figure]:
         Figure("can_wallclock_peak_accel_ratio", ratio(result, "accel"), "",
                f"goal <= 1.1; peak tool acceleration felt {result['accel_felt']:.1f} m/s^2 (at "
                f"{result['accel_peak_at']:.2f} s) over the plan's {result['accel_planned']:.1f} m/s^2; {how}. "
-               f"The drives extrapolate missed periods ({result['extrapolated']} bridged), the stream follows the bus "
-               f"clock; {result['missed']} missed periods, longest stall {result['max_stall_ms']:.1f} ms; faults: "
-               f"{'; '.join(result['faults']) or 'none'}. The estimator on the plan's own joint samples gives "
-               f"{result['accel_planned_estimated']:.1f} m/s^2 (its bias). Side by side, drives that hold (the "
-               f"stream pausing, as before): {held['accel_felt']:.1f} m/s^2, ratio {ratio(held, 'accel'):.2f}, "
-               f"{held['missed']} missed periods, longest stall {held['max_stall_ms']:.1f} ms"),
+               f"The drives run interpolated position mode with their input buffers, setpoints sent "
+               f"{result['lead_ms']:.0f} ms ahead (drive_mode ip_buffered): {result['missed']} missed periods "
+               f"({result['buffered']} covered by the buffers, {result['extrapolated']} beyond them extrapolated), "
+               f"longest stall {result['max_stall_ms']:.1f} ms; faults: {'; '.join(result['faults']) or 'none'}. "
+               f"The estimator on the plan's own joint samples gives {result['accel_planned_estimated']:.1f} m/s^2 "
+               f"(its bias). Side by side, run right after: CSP drives that extrapolate (can_wallclock_csp_peak_"
+               f"accel_ratio) {csp['accel_felt']:.1f} m/s^2, ratio {ratio(csp, 'accel'):.2f}, {csp['missed']} "
+               f"missed; drives that hold (can_wallclock_held_peak_accel_ratio) {held['accel_felt']:.1f} m/s^2, "
+               f"ratio {ratio(held, 'accel'):.2f}, {held['missed']} missed periods, longest stall "
+               f"{held['max_stall_ms']:.1f} ms"),
         Figure("can_wallclock_peak_jerk_ratio", ratio(result, "jerk"), "",
                f"peak tool jerk felt {result['jerk_felt']:.0f} m/s^3 over the plan's {result['jerk_planned']:.0f} "
                f"m/s^3, same run; between 2 ms setpoints the drives' speed reference is second order (its "
@@ -591,6 +600,11 @@ def wallclock_figures(result: dict, held: dict, seconds: float) -> list[Figure]:
                f"even without a miss (the estimator on the plan's own samples: "
                f"{result['jerk_planned_estimated']:.0f} m/s^3); drives that hold (linear interpolation): "
                f"{held['jerk_felt']:.0f} m/s^3, ratio {ratio(held, 'jerk'):.2f}"),
+        Figure("can_wallclock_csp_peak_accel_ratio", ratio(csp, "accel"), "",
+               f"the same figure for CSP drives that extrapolate missed periods ({WALLCLOCK_EXTRAPOLATION * 1e3:.0f} "
+               f"ms, the stream following the bus clock; {csp['extrapolated']} bridged, {csp['missed']} missed, "
+               f"longest stall {csp['max_stall_ms']:.1f} ms; faults: {'; '.join(csp['faults']) or 'none'}), run "
+               f"right after the buffered one: a missed period in a jerk phase is what it cannot know"),
         Figure("can_wallclock_held_peak_accel_ratio", ratio(held, "accel"), "",
                "the same figure for drives that hold on a missed period (extrapolation_time 0, the stream pausing "
                "for missed periods: the behaviour before), run right after the other: the reference"),
@@ -603,14 +617,18 @@ def run() -> list[Figure]:
     figures = machine_figures(float(os.environ.get("PAR4_BENCH_PROBE_SECONDS", "10")))
     for period, label in ((0.002, "500hz"), (0.001, "1khz")):
         # Drives that bridge 20 ms (10 periods at 500 Hz) by extrapolation, as an AX8000 can be set up;
-        # can.yaml's default is 0 (a drive not checked holds): the held run below is that case.
-        result = bus_process_stream(period, seconds, extrapolation=WALLCLOCK_EXTRAPOLATION)
+        # can.yaml's default is 0 (a drive not checked holds): the held run below is that case. At 500 Hz
+        # the drives run interpolated position mode with setpoints ahead (the wall-clock figure's run; the
+        # same SYNC loop), the CSP runs follow it.
+        result = bus_process_stream(period, seconds, extrapolation=WALLCLOCK_EXTRAPOLATION,
+                                    drive_mode="ip_buffered" if label == "500hz" else "csp")
         reference = stream(period, seconds)
         floor = result["floor"]
         note = (f"{seconds:.0f} s of Adept cycles in the bus process (SCHED_FIFO {PROBE_PRIORITY} where permitted), "
                 f"4 simulated drives, physics on the wall clock, {result['ticks']} ticks; p50 {result['p50_ms']:.3f} ms, "
-                f"{result['stalls']} stalls (max {result['max_stall_ms']:.1f} ms), {result['extrapolated']} missed "
-                f"periods bridged by the drives' extrapolation ({WALLCLOCK_EXTRAPOLATION * 1e3:.0f} ms), "
+                f"{result['stalls']} stalls (max {result['max_stall_ms']:.1f} ms), drive_mode {result['drive_mode']}: "
+                f"{result['buffered']} missed periods covered by the drives' input buffers, {result['extrapolated']} "
+                f"bridged by the drives' extrapolation ({WALLCLOCK_EXTRAPOLATION * 1e3:.0f} ms), "
                 f"trajectory delayed {result['delay_s'] * 1e3:.0f} ms "
                 f"by missed periods; faults: {'; '.join(result['faults']) or 'none'}. "
                 f"Before (master and drives in one process with the caller, as in the node until issue 14): "
@@ -634,10 +652,11 @@ def run() -> list[Figure]:
                                   f"goal 0; missed by the bus while the node's process was stopped (SIGSTOP) for "
                                   f"{result['stall_s'] * 1e3:.0f} ms mid-stream, {result['stall_ticks']} SYNCs sent "
                                   f"meanwhile (from the stats read just before and just after)"))
-            # Side by side: the same stream to drives that hold on a missed period (the stream pausing), as
-            # before the extrapolation.
+            # Side by side: the same stream to CSP drives that extrapolate, and to drives that hold on a
+            # missed period (the stream pausing), as before the extrapolation.
+            csp = bus_process_stream(period, seconds, extrapolation=WALLCLOCK_EXTRAPOLATION, twin=False)
             held = bus_process_stream(period, seconds, extrapolation=0.0, twin=False)
-            figures.extend(wallclock_figures(result, held, seconds))
+            figures.extend(wallclock_figures(result, csp, held, seconds))
     boots = boot_time()
     figures.append(Figure("can_boot_s", float(np.median(boots)), "s",
                           f"median of {len(boots)} boots: NMT reset communication -> 4 drives configured (about 50 "
