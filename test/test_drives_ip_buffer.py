@@ -382,3 +382,15 @@ def test_a_replacement_starts_after_the_records_already_sent():
         assert wait_until(lambda: np.allclose([d.q for d in _drives(master, sims)], positions[-1], atol=2e-3),
                           timeout=3.0)
         assert master.stats.clamped_setpoints == clamped and not master.faults
+
+
+def test_sync_jitter_and_late_syncs_leave_the_records_on_the_drives_grid():
+    """SYNCs late by up to 0.3 ms at random, two of them 1.2 and 1.7 ms late: the drive takes its records
+    on its own slot grid (locked to SYNC slowly), so the arm feels what it feels with ideal SYNCs (with
+    the CSP drive's faster lock, 0.05 of each offset, the grid's moves stretched segments: 1.06)."""
+    rng = np.random.default_rng(3)
+    jitter = {k: float(rng.uniform(0.0, 0.0003)) for k in range(1, 251)}
+    jitter.update({100: 0.0012, 160: 0.0017})
+    drive = buffered_drive(jerk_phases)
+    felt = felt_acceleration(*buffered_stream(drive, jerk_phases, 0.5, jitter=jitter))
+    assert felt <= 1.02 * BUFFERED_BASELINE and drive.underrun_periods == 0, felt

@@ -55,6 +55,10 @@ HEARTBEAT_WAKE = 0.01  # s: the longest the heartbeat thread sleeps
 MAX_CATCH_UP_S = 0.1  # longest gap the model integrates at once (a stalled master)
 JITTER_TOLERANCE = 0.5  # periods a segment is extrapolated when the next SYNC is late (no extrapolation)
 SLOT_LOCK = 0.05  # fraction of a SYNC's offset from its slot the drive's slot grid moves by (extrapolation)
+# ... in interpolated position mode, where the grid alone times the records: each move of it stretches a
+# segment (0.05 of a 0.3 ms jitter moved the speed reference by 0.75 %, felt as 6 % more acceleration);
+# 0.005 still follows a clock drift of 1000 ppm with less than 0.5 ms of phase
+BUFFERED_SLOT_LOCK = 0.005
 # A SYNC up to this fraction of a period before a slot of the drive's grid is that slot's; one later, up
 # to a period late, is the slot before's: the master counts a SYNC as missed only a whole period late.
 SLOT_EARLY = 0.1
@@ -531,7 +535,7 @@ class SimulatedDrive:
         record from the input buffer at each boundary of its slot grid (one per interpolation period,
         whether a SYNC came or not: a SYNC or RPDO that is late or missing costs nothing while the
         buffer holds records). The grid is locked to SYNC like a PLL: each SYNC moves it by SLOT_LOCK of
-        its offset from the nearest boundary. An empty buffer at a boundary (or a record that arrived
+        its offset from the nearest boundary (BUFFERED_SLOT_LOCK). An empty buffer at a boundary (or a record that arrived
         after it) is an underrun: the reference goes on as extrapolated_speed says (the last records'
         motion for extrapolation_time, then the quick stop deceleration down to rest), and the next
         record is the target of the slot it arrives for, as a CSP drive that extrapolates takes it."""
@@ -546,7 +550,8 @@ class SimulatedDrive:
             self.slot_time = now  # interpolation starts: the first boundary is the next SYNC (its record comes after this one)
         while self.slot_time + period <= now + 1e-9:
             boundary = self.slot_time + period
-            steps = max(0, math.ceil((boundary - self.physics_time) * INTERNAL_RATE_HZ - 1e-6))
+            # (the loop step nearest the boundary: the drive's interpolation starts on one of its ticks)
+            steps = max(0, round((boundary - self.physics_time) * INTERNAL_RATE_HZ))
             self._integrate(steps * h, period, steps)
             self.physics_time += steps * h
             self.slot_time = boundary
@@ -557,7 +562,7 @@ class SimulatedDrive:
         offset = now - self.slot_time
         if offset > 0.5 * period:
             offset -= period  # an early SYNC: the boundary ahead is its own
-        self.slot_time += SLOT_LOCK * offset
+        self.slot_time += BUFFERED_SLOT_LOCK * offset
 
     def _next_record(self, boundary: float, period: float) -> None:
         record = self.ip_buffer.pop(boundary)
