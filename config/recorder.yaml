@@ -27,3 +27,12 @@
                             # the most a crash (SIGKILL, not SIGINT) can lose
     reorder_window: 0.25    # s of receive time held to write messages in log-time order (strict MCAP readers)
     discovery_period: 0.5   # s between looks at the ROS graph for topics still without a subscription
+    # Splitting, as `ros2 bag record --max-bag-duration / --max-bag-size` (0 = that limit off): the bag
+    # directory then holds <bag>_0.mcap, <bag>_1.mcap, ... listed in metadata.yaml, each file complete
+    # on its own; par4-analyze and ros2 bag read them as one recording. An MCAP file keeps about 1 kB of
+    # chunk index in the recorder's memory per chunk (one per flush_interval) until the file is closed:
+    # the duration limit is what bounds the recorder's memory (~3.7 MB per hour-long file of the
+    # default topics), whatever the data rate. rosbag2 does not split by default; one hour here keeps
+    # a recording of minutes in one file, as ros2 bag would, and a recorder left running for days flat.
+    max_bag_duration: 3600  # s of log time per file (integer, as rosbag2's); 0 = no split by duration
+    max_bag_size: 0         # bytes per file, 0 = no split by size, else >= 65536 (a file exceeds it by at most a chunk)

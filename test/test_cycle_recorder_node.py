@@ -166,15 +166,18 @@ def _flushed_counts(bag_path) -> dict[str, int]:
     return counts
 
 
-def test_sigkill_loses_at_most_the_last_flush_interval(ros, executor, tmp_path):
-    """A recorder killed mid-run (no chance to close the bag) leaves metadata.yaml and an MCAP file
-    that hold every message received up to the last flush."""
+@pytest.mark.parametrize("split", [False, True], ids=["one_file", "split"])
+def test_sigkill_loses_at_most_the_last_flush_interval(ros, executor, tmp_path, split):
+    """A recorder killed mid-run (no chance to close the bag) leaves metadata.yaml and MCAP files
+    that hold every message received up to the last flush; a bag split every second, its finished
+    files and the last one up to its last flush."""
     from sensor_msgs.msg import JointState
 
     flush, window, rate = 0.2, 0.25, 500.0
-    namespace = f"/kill{os.getpid()}"
+    namespace = f"/kill{os.getpid()}{'s' if split else ''}"
     bag_path = tmp_path / "bag"
-    process = _start_recorder(namespace, bag_path, f"flush_interval:={flush}", f"reorder_window:={window}")
+    process = _start_recorder(namespace, bag_path, f"flush_interval:={flush}", f"reorder_window:={window}",
+                              f"max_bag_duration:={1 if split else 0}")
     try:
         node = ros.create_node("kill_test_publisher", namespace=namespace)
         executor.add_node(node)
@@ -182,7 +185,7 @@ def test_sigkill_loses_at_most_the_last_flush_interval(ros, executor, tmp_path):
         _wait_until(lambda: publisher.get_subscription_count() > 0, timeout=30, what="recorder subscription")
         time.sleep(0.5)
         published, start = 0, time.monotonic()
-        while time.monotonic() - start < 2.0:
+        while time.monotonic() - start < (3.5 if split else 2.0):
             publisher.publish(JointState(name=["joint_0", "joint_1", "joint_2", "joint_3"],
                                          position=[float(published)] * 4))
             published += 1
@@ -199,16 +202,24 @@ def test_sigkill_loses_at_most_the_last_flush_interval(ros, executor, tmp_path):
         positions = [m.message.position[0] for m in bag.messages([f"{namespace}/joint_states"])]
         assert bag.truncated   # no footer: the bag was never closed
         listed = {t.name: t.message_count for t in bag.topics()}
+        files = bag.files()
     assert positions == [positions[0] + i for i in range(len(positions))]   # nothing lost in between
+    # Split: files of less than 1 s of log time each, all finished but the last (killed mid-file).
+    assert [f.finished for f in files] == [True] * (len(files) - 1) + [False]
+    assert len(files) >= 3 if split else len(files) == 1
+    assert sum(f.message_count for f in files) == len(positions)
+    assert all(f.end_ns - f.start_ns < 1_000_000_000 for f in files[:-1]) if split else True
     # Lost: what arrived in the last flush interval and reorder window (plus a loaded VM's slack).
     lost = published - 1 - positions[-1]
     assert lost <= (flush + window + 0.5) * rate, (published, positions[-1])
     assert 0 < listed[f"{namespace}/joint_states"] <= len(positions)
 
 
-def test_killed_recorder_bag_analyses_like_the_original(ros, executor, tmp_path):
+@pytest.mark.parametrize("split", [False, True], ids=["one_file", "split"])
+def test_killed_recorder_bag_analyses_like_the_original(ros, executor, tmp_path, split):
     """A synthetic run replayed into a recorder process that is then killed with SIGKILL: the
-    unfinished bag (no footer, metadata from the last flush) analyses like the original."""
+    unfinished bag (no footer, metadata from the last flush) analyses like the original; split
+    every second (the replay spread over 3 s), the same across its files."""
     from rosbags.highlevel import AnyReader
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
@@ -220,9 +231,9 @@ def test_killed_recorder_bag_analyses_like_the_original(ros, executor, tmp_path)
 
     original = tmp_path / "original"
     write_run(original, Par4Kinematics(Par4Model.load()), cycles=2, delay=0.003, namespace="/src")
-    namespace = f"/killed{os.getpid()}"
+    namespace = f"/killed{os.getpid()}{'s' if split else ''}"
     bag_path = tmp_path / "bag"
-    process = _start_recorder(namespace, bag_path, "flush_interval:=0.2")
+    process = _start_recorder(namespace, bag_path, "flush_interval:=0.2", f"max_bag_duration:={1 if split else 0}")
     try:
         node = ros.create_node("killed_replay_publisher", namespace=namespace)
         executor.add_node(node)
@@ -236,10 +247,11 @@ def test_killed_recorder_bag_analyses_like_the_original(ros, executor, tmp_path)
         _wait_until(lambda: all(p.get_subscription_count() > 0 for p in publishers.values()), timeout=30,
                     what="recorder subscriptions")
         time.sleep(1.0)   # both ends matched
+        pause = 3.0 / (len(raw) / 200) if split else 0.01
         for index, (topic, data) in enumerate(raw):
             publishers[topic].publish(data)
             if index % 200 == 0:
-                time.sleep(0.01)
+                time.sleep(pause)
         # Every message received and flushed (metadata.yaml counts them), then the kill.
         expected = collections.Counter(f"{namespace}/{topic.rsplit('/', 1)[1]}" for topic, _ in raw)
         _wait_until(lambda: all(_flushed_counts(bag_path).get(t, 0) >= n for t, n in expected.items()),
@@ -252,6 +264,10 @@ def test_killed_recorder_bag_analyses_like_the_original(ros, executor, tmp_path)
             process.communicate()
     ours, theirs = analyze_bag(bag_path), analyze_bag(original)
     assert ours.truncated
+    with BagReader(bag_path) as bag:
+        files = bag.files()
+    assert len(files) >= 3 if split else len(files) == 1
+    assert [f.finished for f in files] == [True] * (len(files) - 1) + [False]
     assert len(ours.cycles) == len(theirs.cycles) == 2
     for a, b in zip(ours.cycles, theirs.cycles):
         assert a.row() == pytest.approx(b.row(), nan_ok=True)
@@ -262,6 +278,35 @@ def test_bad_configuration_is_refused_with_a_reason(ros, tmp_path):
 
     with pytest.raises(ConfigError, match="topic_types"):
         _recorder(tmp_path, "/bad", topics=["a", "b"], topic_types=["std_msgs/msg/String"])
+
+
+def test_bad_split_limits_are_refused_at_start_and_on_set(ros, tmp_path):
+    """max_bag_duration / max_bag_size: out of range or of the wrong type, refused with a one-line
+    reason (at start-up: no bag created); on set, the node goes on with its limits; a good set applies."""
+    from rclpy.parameter import Parameter
+
+    from par4_ros.bag.split import MIN_BAGFILE_SIZE
+    from par4_ros.config import ConfigError
+
+    with pytest.raises(ConfigError, match="max_bag_size 100 bytes must be 0"):
+        _recorder(tmp_path, "/badsplit", max_bag_size=100)
+    assert not (tmp_path / "bag").exists()
+    recorder = _recorder(tmp_path, "/setsplit", max_bag_duration=0)
+    try:
+        for name, value in (("max_bag_size", 1000), ("max_bag_size", -1), ("max_bag_duration", -5),
+                            ("max_bag_duration", 2.5), ("max_bag_duration", 10 ** 12)):
+            (result,) = recorder.set_parameters([Parameter(name, value=value)])
+            assert not result.successful and "\n" not in result.reason, (name, value)
+            # rclpy's own type check (before the node's) names the type, not the parameter
+            assert name in result.reason or "expected 'Type.INTEGER'" in result.reason, result.reason
+        assert (recorder._writer.writer.max_bagfile_duration_ns, recorder._writer.writer.max_bagfile_size) == (0, 0)
+        results = recorder.set_parameters([Parameter("max_bag_size", value=MIN_BAGFILE_SIZE),
+                                           Parameter("max_bag_duration", value=60)])
+        assert all(result.successful for result in results)
+        assert (recorder._writer.writer.max_bagfile_duration_ns, recorder._writer.writer.max_bagfile_size) == \
+            (60_000_000_000, MIN_BAGFILE_SIZE)
+    finally:
+        recorder.close()
 
 
 @pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])

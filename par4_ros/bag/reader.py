@@ -4,7 +4,9 @@ MCAP storage is read as a stream, one record after the other, with the `mcap` li
 reader: memory stays bounded by a chunk, whatever the bag's length, and a file that is still being
 written, or whose writer was killed (no summary, no footer, a last chunk cut short), is read up to its
 last complete chunk; `truncated` then says where it ended. Such a bag may lack metadata.yaml too: the
-.mcap file (or the directory holding it) is enough. Messages come in log-time order (a reorder window
+.mcap file (or the directory holding it) is enough. A split bag (`<bag>_0.mcap`, `<bag>_1.mcap`, ...:
+par4_ros.bag.split) is read as one recording, file after file in recording order, its last file
+possibly unfinished; `files()` gives each file's time range. Messages come in log-time order (a reorder window
 of REORDER_WINDOW_S puts right what a writer wrote slightly out of order; cycle_recorder writes them
 in order), one at a time (`messages`) or a chunk's worth at a time (`batches`: arrays of log times,
 channels and byte offsets into one buffer, for readers that decode many messages of a type with
@@ -28,8 +30,19 @@ import yaml
 
 from .errors import BagError
 from .msgdefs import SEPARATOR, interface_file, normalize_type_name
+from .split import in_recording_order, storage_index
 
 REORDER_WINDOW_S = 2.0
+
+
+@dataclass(frozen=True)
+class FileSummary:
+    """One storage file of a bag: its messages' log-time range and count."""
+    path: pathlib.Path
+    start_ns: int
+    end_ns: int
+    message_count: int
+    finished: bool         # summary and footer written (False: the writer is running or was killed)
 
 
 @dataclass(frozen=True)
@@ -198,18 +211,34 @@ def _locate(path: pathlib.Path) -> tuple[pathlib.Path, dict | None, list[pathlib
             return path.parent, None, [path], "mcap"
     metadata = _metadata(path)
     if metadata is None:
-        files = sorted(path.glob("*.mcap"))
+        files = in_recording_order(path.glob("*.mcap"))
         if not files:
             raise BagError(f"{path}: not a rosbag2 bag (no metadata.yaml and no .mcap file)")
         return path, None, files, "mcap"
     storage = str(metadata.get("storage_identifier", ""))
     names = metadata.get("relative_file_paths") or []
     files = [path / name for name in names if (path / name).exists()]
+    if storage == "mcap" and files:
+        files += _unlisted_continuations(path, files)
     if storage == "mcap" and not files:
-        files = sorted(path.glob("*.mcap"))
+        files = in_recording_order(path.glob("*.mcap"))
     if storage == "mcap" and not files:
         raise BagError(f"{path}: metadata.yaml names {names} but no such .mcap file is there")
     return path, metadata, files, storage
+
+
+def _unlisted_continuations(directory: pathlib.Path, listed: list[pathlib.Path]) -> list[pathlib.Path]:
+    """Storage files of a split bag numbered after the last one metadata.yaml lists: a writer killed
+    between starting a file and rewriting metadata.yaml leaves one."""
+    last = storage_index(listed[-1].name)
+    if last is None:
+        return []
+    later = []
+    for file in directory.glob("*.mcap"):
+        named = storage_index(file.name)
+        if named is not None and named[0] == last[0] and named[1] > last[1]:
+            later.append(file)
+    return in_recording_order(later)
 
 
 class BagReader:
@@ -222,6 +251,7 @@ class BagReader:
         self._schemas: dict[int, tuple[str, str]] = {}      # MCAP schema id -> (type, definition)
         self._channels: dict[int, int] = {}    # MCAP channel id of the file being read -> index in _channel_list
         self._channel_list: list[tuple[str, str, str]] = []   # (topic, type, definition) of every channel read
+        self._channel_index: dict[tuple[str, str, str], int] = {}   # the same channel in every file: one entry
         self._topics: list[TopicSummary] | None = None
         self.truncated: str | None = None   # where an unfinished MCAP file ended, once read
         self._open = False
@@ -293,6 +323,36 @@ class BagReader:
                 key = (channel.topic, type_name)
                 counts[key] = counts.get(key, 0) + int(stats.get(channel.id, 0))
         return [TopicSummary(topic, type_name, count) for (topic, type_name), count in counts.items()]
+
+    def files(self) -> list[FileSummary]:
+        """The bag's MCAP storage files in recording order, each with its messages' log-time range and
+        count: from its summary if it has one, else (an unfinished file) from what its complete chunks hold."""
+        from mcap.reader import SeekingReader
+
+        self._require()
+        out = []
+        for file in self._files if self.storage == "mcap" else []:
+            try:
+                with open(file, "rb") as stream:
+                    statistics = SeekingReader(stream).get_summary().statistics
+            except Exception:  # noqa: BLE001 (no or broken summary: an unfinished file)
+                statistics = None
+            if statistics is not None:
+                out.append(FileSummary(file, int(statistics.message_start_time), int(statistics.message_end_time),
+                                       int(statistics.message_count), True))
+                continue
+            saved = self._schemas, self._channels   # a batches() in progress keeps its file's ids
+            self._schemas, self._channels = {}, {}
+            count, start, end = 0, 0, 0
+            try:
+                for _, _, log, _, _ in self._records(file):
+                    start = int(log.min()) if not count else min(start, int(log.min()))
+                    end = max(end, int(log.max()))
+                    count += int(log.size)
+            finally:
+                self._schemas, self._channels = saved
+            out.append(FileSummary(file, start, end, count, False))
+        return out
 
     def _scan_topics(self) -> list[TopicSummary]:
         found: dict[tuple[str, str], int] = {}
@@ -425,8 +485,12 @@ class BagReader:
             elif opcode == 0x04:  # Channel
                 record = Channel.read(ReadDataStream(BytesIO(data[body:pos])))
                 type_name, definition = self._schemas.get(record.schema_id, ("", ""))
-                channels[record.id] = len(self._channel_list)
-                self._channel_list.append((record.topic, type_name, definition))
+                entry = (record.topic, type_name, definition)
+                index = self._channel_index.get(entry)
+                if index is None:
+                    index = self._channel_index[entry] = len(self._channel_list)
+                    self._channel_list.append(entry)
+                channels[record.id] = index
                 accepted.pop(record.id, None)
                 if scan:
                     yield (record.topic, type_name)

@@ -1,7 +1,9 @@
 """Write rosbag2 bags in MCAP storage, laid out as Jazzy's `ros2 bag record` writes them (no ROS).
 
 A bag is a directory holding `<name>_0.mcap` and `metadata.yaml` (rosbag2 metadata version 9,
-ros_distro jazzy). The MCAP file uses the `ros2` profile, one `ros2msg` schema per type with the full
+ros_distro jazzy); with a split limit (max_bagfile_duration_ns, max_bagfile_size: par4_ros.bag.split)
+it holds `<name>_0.mcap`, `<name>_1.mcap`, ..., each file self-contained (its schemas and channels
+written again, its own summary and chunk index) and listed in metadata.yaml. The MCAP file uses the `ros2` profile, one `ros2msg` schema per type with the full
 definition embedded (so ros2 bag, Foxglove, PlotJuggler and mcap's own readers decode par4_msgs types
 without the package installed), channel metadata `offered_qos_profiles` and `topic_type_hash`, and a
 `rosbag2` metadata record carrying the serialized bag metadata, as rosbag2_storage_mcap does.
@@ -38,6 +40,7 @@ from mcap.writer import CompressionType, Writer as McapWriter
 
 from .errors import BagError
 from .msgdefs import normalize_type_name, type_info
+from .split import CountingStream, check_split_limits, storage_name
 
 METADATA_VERSION = 9          # what Jazzy's rosbag2 writes
 ROS_DISTRO = "jazzy"
@@ -82,11 +85,12 @@ def qos_profile(history: str = "keep_last", depth: int = 10, reliability: str = 
 
 @dataclass
 class _Topic:
-    channel_id: int
+    channel_id: int       # the bag's id for the topic (what add_topic returned), the same in every file
     name: str
     type_name: str
     type_hash: str
     offered_qos_profiles: list[dict[str, Any]]
+    definition: str
     serialization_format: str = "cdr"
     message_count: int = 0
 
@@ -99,6 +103,8 @@ class BagWriter:
     compression: str = "zstd"
     chunk_size: int = DEFAULT_CHUNK_SIZE
     custom_data: Mapping[str, str] = field(default_factory=dict)
+    max_bagfile_duration_ns: int = 0   # a new storage file before a message this much later than the file's first
+    max_bagfile_size: int = 0          # a new storage file once this many bytes of the current one are on the disk
 
     def __post_init__(self) -> None:
         self.path = pathlib.Path(self.path)
@@ -106,10 +112,16 @@ class BagWriter:
             raise BagError(f"compression {self.compression!r} is not one of {', '.join(COMPRESSION)}")
         if not 1024 <= int(self.chunk_size) <= 1 << 30:
             raise BagError(f"chunk_size {self.chunk_size} must be within 1 KiB..1 GiB")
-        self.storage_path = self.path / f"{self.path.name}_0.mcap"
-        self._stream = None
+        self.set_split_limits(self.max_bagfile_duration_ns, self.max_bagfile_size)
+        self.storage_path = self.path / storage_name(self.path.name, 0)
+        self._stream: CountingStream | None = None
         self._mcap: McapWriter | None = None
-        self._schemas: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}      # type -> schema id in the current file
+        self._file_channels: dict[int, int] = {}   # bag channel id -> channel id in the current file
+        self._finished_files: list[dict[str, Any]] = []   # `files` entries of the files before the current one
+        self._file_start_ns: int | None = None
+        self._file_end_ns = 0
+        self._file_messages = 0
         self._topics: dict[int, _Topic] = {}
         self._topic_keys: dict[tuple[str, str], int] = {}
         self._declared: dict[tuple[str, str], list[dict[str, Any]]] = {}   # topics without a channel yet
@@ -118,6 +130,7 @@ class BagWriter:
         self._last_log_ns = 0
         self._message_count = 0
         self.late_log_times = 0   # messages written with the last log time because theirs was earlier
+        self.files_split = 0      # storage files finished because of a split limit
         self.closed = False
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -128,14 +141,46 @@ class BagWriter:
             raise BagError(f"bag {self.path} exists already; choose a new name (bags are never overwritten)")
         try:
             self.path.mkdir(parents=True)
-            self._stream = open(self.storage_path, "xb")
         except OSError as error:
             raise BagError(f"cannot create bag {self.path}: {error.strerror or error}") from error
+        self._open_file(self.storage_path)
+        self.write_metadata()   # a bag from the start: readable even if the recorder never closes it
+        return self
+
+    def _open_file(self, path: pathlib.Path) -> None:
+        """Start a storage file: header, then the schema and channel of every topic the bag has (so
+        the file is read on its own, as rosbag2 writes every topic into each file of a split bag)."""
+        try:
+            stream = open(path, "xb")
+        except OSError as error:
+            raise BagError(f"cannot create {path}: {error.strerror or error}") from error
+        self.storage_path = path
+        self._stream = CountingStream(stream)
         self._mcap = McapWriter(self._stream, chunk_size=int(self.chunk_size),
                                 compression=COMPRESSION[self.compression])
         self._mcap.start(profile="ros2", library=_library_name())
-        self.write_metadata()   # a bag from the start: readable even if the recorder never closes it
-        return self
+        self._schemas, self._file_channels = {}, {}
+        self._file_start_ns, self._file_end_ns, self._file_messages = None, 0, 0
+        for topic in self._topics.values():   # in channel id order
+            self._register(topic)
+
+    def _register(self, topic: _Topic) -> None:
+        """The topic's schema (once per file) and channel in the current file."""
+        mcap = self._mcap
+        if topic.type_name not in self._schemas:
+            self._schemas[topic.type_name] = mcap.register_schema(topic.type_name, "ros2msg",
+                                                                  topic.definition.encode("utf-8"))
+        profiles = topic.offered_qos_profiles
+        self._file_channels[topic.channel_id] = mcap.register_channel(
+            topic.name, topic.serialization_format, self._schemas[topic.type_name],
+            {"offered_qos_profiles": _dump_yaml(profiles).strip() if profiles else "",
+             "topic_type_hash": topic.type_hash})
+
+    def set_split_limits(self, max_bagfile_duration_ns: int, max_bagfile_size: int) -> None:
+        """Change the split limits (0: none); they apply from the next message on, to the current file too."""
+        check_split_limits(int(max_bagfile_duration_ns) / 1e9, int(max_bagfile_size))
+        self.max_bagfile_duration_ns = int(max_bagfile_duration_ns)
+        self.max_bagfile_size = int(max_bagfile_size)
 
     def __enter__(self) -> "BagWriter":
         return self.open()
@@ -152,7 +197,7 @@ class BagWriter:
                   definition: str | None = None, type_hash: str | None = None,
                   serialization_format: str = "cdr") -> int:
         """Register a topic and return its channel id (definition and hash default to the installed type's)."""
-        mcap = self._require_open()
+        self._require_open()
         if not name or not name.startswith("/"):
             raise BagError(f"topic name {name!r} must be absolute (start with '/')")
         type_name = normalize_type_name(type_name)
@@ -163,15 +208,12 @@ class BagWriter:
             info = type_info(type_name)
             definition = info.definition if definition is None else definition
             type_hash = info.type_hash if type_hash is None else type_hash
-        if type_name not in self._schemas:
-            self._schemas[type_name] = mcap.register_schema(type_name, "ros2msg", definition.encode("utf-8"))
         profiles = [dict(profile) for profile in offered_qos_profiles] or self._declared.get(key, [])
         self._declared.pop(key, None)
-        channel_id = mcap.register_channel(
-            name, serialization_format, self._schemas[type_name],
-            {"offered_qos_profiles": _dump_yaml(profiles).strip() if profiles else "",
-             "topic_type_hash": type_hash})
-        self._topics[channel_id] = _Topic(channel_id, name, type_name, type_hash, profiles, serialization_format)
+        channel_id = len(self._topics) + 1
+        topic = _Topic(channel_id, name, type_name, type_hash, profiles, definition, serialization_format)
+        self._register(topic)
+        self._topics[channel_id] = topic
         self._topic_keys[key] = channel_id
         return channel_id
 
@@ -186,18 +228,42 @@ class BagWriter:
         if received < 0:
             raise BagError(f"negative timestamp {received} on {topic.name}")
         log_time_ns = received
-        if received < self._last_log_ns:   # never backwards within the file
+        if received < self._last_log_ns:   # never backwards within the bag, from one file to the next too
             log_time_ns = self._last_log_ns
             self.late_log_times += 1
         self._last_log_ns = log_time_ns
-        mcap.add_message(channel_id, log_time=log_time_ns, data=bytes(data),
+        if self._file_messages and self._split_due(log_time_ns):
+            self._next_file()
+            mcap = self._mcap
+        mcap.add_message(self._file_channels[channel_id], log_time=log_time_ns, data=bytes(data),
                          publish_time=received if publish_time_ns is None else int(publish_time_ns),
                          sequence=topic.message_count)
         topic.message_count += 1
         self._message_count += 1
-        if self._start_ns is None or log_time_ns < self._start_ns:
+        if self._start_ns is None:
             self._start_ns = log_time_ns
-        self._end_ns = max(self._end_ns, log_time_ns)
+        self._end_ns = log_time_ns
+        if self._file_start_ns is None:
+            self._file_start_ns = log_time_ns
+        self._file_end_ns = log_time_ns
+        self._file_messages += 1
+
+    def _split_due(self, log_time_ns: int) -> bool:
+        """The current file is full: this message would take its span to the duration limit, or its
+        finished chunks on the disk have reached the size limit (what a chunk holds is counted once
+        the chunk is written, so a file exceeds the size limit by at most a chunk and its summary)."""
+        duration, size = self.max_bagfile_duration_ns, self.max_bagfile_size
+        return bool((duration and log_time_ns - self._file_start_ns >= duration)
+                    or (size and self._stream.written >= size))
+
+    def _next_file(self) -> None:
+        """Finish the current storage file (last chunk, chunk index, summary, footer: its indexes are
+        then off the memory) and start the next one; metadata.yaml lists both before a message goes
+        into the new file."""
+        self._finish_file()
+        self._open_file(self.path / storage_name(self.path.name, len(self._finished_files)))
+        self.write_metadata()
+        self.files_split += 1
 
     def flush(self) -> None:
         """Finish the current chunk, push it to the disk and update metadata.yaml (bounds what a
@@ -210,6 +276,11 @@ class BagWriter:
         except OSError:
             pass
         self.write_metadata()
+
+    @property
+    def file_count(self) -> int:
+        """Storage files of the bag so far, the one being written included."""
+        return len(self._finished_files) + (1 if self._mcap is not None else 0)
 
     def set_offered_qos(self, channel_id: int, offered_qos_profiles: Iterable[Mapping[str, Any]]) -> None:
         """Complete a topic's offered QoS profiles (publishers that appeared after the channel was
@@ -252,7 +323,9 @@ class BagWriter:
         """The rosbag2_bagfile_information mapping, in Jazzy's key order."""
         start = self._start_ns or 0
         duration = max(0, self._end_ns - start) if self._message_count else 0
-        relative = self.storage_path.name
+        files = list(self._finished_files)
+        if self._mcap is not None:
+            files.append(self._file_information())
         return {
             "version": METADATA_VERSION,
             "storage_identifier": "mcap",
@@ -273,31 +346,45 @@ class BagWriter:
                 for (name, type_name), profiles in self._declared.items()],
             "compression_format": "",
             "compression_mode": "",
-            "relative_file_paths": [relative],
-            "files": [{"path": relative, "starting_time": {"nanoseconds_since_epoch": start},
-                       "duration": {"nanoseconds": duration}, "message_count": self._message_count}],
+            "relative_file_paths": [entry["path"] for entry in files],
+            "files": files,
             "custom_data": dict(self.custom_data) or None,
             "ros_distro": ROS_DISTRO,
         }
+
+    def _file_information(self) -> dict[str, Any]:
+        """The current file's `files` entry of metadata.yaml."""
+        start = self._file_start_ns or 0
+        return {"path": self.storage_path.name, "starting_time": {"nanoseconds_since_epoch": start},
+                "duration": {"nanoseconds": max(0, self._file_end_ns - start) if self._file_messages else 0},
+                "message_count": self._file_messages}
+
+    def _finish_file(self) -> None:
+        """The current file's rosbag2 record (the bag's metadata as of now), summary and footer, on the
+        disk; the MCAP writer and what it kept for the summary are let go."""
+        for (name, type_name), profiles in list(self._declared.items()):   # recorded, but no message came
+            self.add_topic(name, type_name, profiles)
+        information = self.metadata()
+        mcap, stream = self._mcap, self._stream
+        self._mcap = None
+        self._finished_files.append(self._file_information())
+        try:
+            mcap.add_metadata("rosbag2", {"serialized_metadata": _dump_yaml(information),
+                                          "ROS_DISTRO": ROS_DISTRO})
+            mcap.finish()
+            stream.flush()
+            os.fsync(stream.fileno())
+            stream.close()
+        except OSError as error:
+            raise BagError(f"cannot finish {self.storage_path}: {error.strerror or error}") from error
 
     def close(self) -> None:
         """Write the MCAP summary and footer, then metadata.yaml (atomically). Safe to call twice."""
         if self._mcap is None:
             return
-        for (name, type_name), profiles in list(self._declared.items()):   # recorded, but no message came
-            self.add_topic(name, type_name, profiles)
-        mcap, self._mcap = self._mcap, None
-        information = self.metadata()
         try:
-            mcap.add_metadata("rosbag2", {"serialized_metadata": _dump_yaml(information),
-                                          "ROS_DISTRO": ROS_DISTRO})
-            mcap.finish()
-            self._stream.flush()
-            os.fsync(self._stream.fileno())
-            self._stream.close()
+            self._finish_file()
             self.write_metadata()
-        except OSError as error:
-            raise BagError(f"cannot finish bag {self.path}: {error.strerror or error}") from error
         finally:
             self.closed = True
 
@@ -356,6 +443,10 @@ class QueuedBagWriter:
     def declare_topic(self, name: str, type_name: str, profiles=()) -> None:
         with self._lock:
             self.writer.declare_topic(name, type_name, profiles)
+
+    def set_split_limits(self, max_bagfile_duration_ns: int, max_bagfile_size: int) -> None:
+        with self._lock:
+            self.writer.set_split_limits(max_bagfile_duration_ns, max_bagfile_size)
 
     def submit(self, channel_id: int, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> bool:
         """Queue one message; False if it was dropped (queue full, writer failed or closing)."""

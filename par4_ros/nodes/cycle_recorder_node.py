@@ -9,6 +9,10 @@ queue is drained, the MCAP summary and metadata.yaml are written. metadata.yaml 
 the bag opens and at every flush, so a recorder killed with SIGKILL leaves a bag that loses at most
 the last flush_interval + reorder_window.
 
+A bag is split as `ros2 bag record --max-bag-duration/--max-bag-size` splits it (max_bag_duration,
+max_bag_size; settable while recording): each storage file closed at its limit takes its chunk
+index with it, so a recorder left running keeps bounded memory (par4_ros.bag.split).
+
 Each topic's bag channel is created with its first message, with the QoS of the publishers known
 then (the ROS graph is looked at again at that moment); publishers that appear later are added to
 the topic's offered_qos_profiles in metadata.yaml at the next discovery look.
@@ -27,6 +31,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rcl_interfaces.msg import SetParametersResult
 
 from ..bag import BagError, BagWriter, QueuedBagWriter, normalize_type_name, qos_profile, type_info
+from ..bag.split import MAX_BAGFILE_DURATION_S, MAX_BAGFILE_SIZE, check_split_limits
 from ..config import ConfigError, config_path, load_parameters
 from .common import declare_config_parameters, run_node
 
@@ -40,7 +45,10 @@ RANGES = {
     "flush_interval": (0.05, 600.0),
     "discovery_period": (0.05, 60.0),
     "reorder_window": (0.0, 10.0),
+    "max_bag_duration": (0, MAX_BAGFILE_DURATION_S),   # 0 = no split; max_bag_size's floor: check_split_limits
+    "max_bag_size": (0, MAX_BAGFILE_SIZE),
 }
+SPLIT_LIMITS = ("max_bag_duration", "max_bag_size")
 READ_ONLY = ("topics", "topic_types", "output", "compression", "chunk_size", "qos_depth", "max_queue",
              "reorder_window")
 DESCRIPTIONS = {
@@ -54,6 +62,10 @@ DESCRIPTIONS = {
     "flush_interval": "s between forced chunk flushes (bounds what a crash can lose)",
     "discovery_period": "s between looks at the graph for topics without a subscription yet (and new publishers' QoS)",
     "reorder_window": "s of receive time over which messages are put in log-time order before they are written",
+    "max_bag_duration": "s of log time per storage file before the next one starts (0 = no split), "
+                        "as ros2 bag record --max-bag-duration",
+    "max_bag_size": "bytes per storage file before the next one starts (0 = no split, else >= 65536), "
+                    "as ros2 bag record --max-bag-size",
 }
 
 
@@ -130,11 +142,17 @@ class CycleRecorder(Node):
                 raise ConfigError(f"topic {full_name} is listed twice")
             self._recordings[full_name] = _Recording(full_name, type_name)
 
+        try:
+            check_split_limits(settings["max_bag_duration"], settings["max_bag_size"])
+        except BagError as error:
+            raise ConfigError(str(error)) from error
         output = str(settings["output"]) or time.strftime("par4_cycles_%Y_%m_%d-%H_%M_%S")
         self.bag_path = pathlib.Path(output).expanduser().resolve()
         writer = BagWriter(self.bag_path, compression=str(settings["compression"]),
                            chunk_size=int(settings["chunk_size"]),
-                           custom_data={"recorder": f"{self.get_namespace().rstrip('/')}/{NODE_NAME}"})
+                           custom_data={"recorder": f"{self.get_namespace().rstrip('/')}/{NODE_NAME}"},
+                           max_bagfile_duration_ns=int(settings["max_bag_duration"]) * 1_000_000_000,
+                           max_bagfile_size=int(settings["max_bag_size"]))
         writer.open()
         self._writer = QueuedBagWriter(writer, max_queue=int(settings["max_queue"]),
                                        flush_interval=float(settings["flush_interval"]),
@@ -144,7 +162,9 @@ class CycleRecorder(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._discover()
         self._discovery_timer = self.create_timer(float(settings["discovery_period"]), self._discover)
-        self.get_logger().info(f"recording {len(self._recordings)} topics to {self.bag_path}")
+        self._split_limits = {name: int(settings[name]) for name in SPLIT_LIMITS}
+        self.get_logger().info(f"recording {len(self._recordings)} topics to {self.bag_path}"
+                               f" ({_split_text(**self._split_limits)})")
 
     # -- parameters ----------------------------------------------------------------------------
     def _on_set_parameters(self, parameters) -> SetParametersResult:
@@ -158,6 +178,18 @@ class CycleRecorder(Node):
                 if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
                     return SetParametersResult(successful=False,
                                                reason=f"{parameter.name} must be a number in [{lo}, {hi}] s")
+        limits = dict(self._split_limits)
+        for parameter in parameters:
+            if parameter.name in SPLIT_LIMITS:   # integers: rclpy refuses another type before this
+                limits[parameter.name] = int(parameter.value)
+        try:
+            check_split_limits(limits["max_bag_duration"], limits["max_bag_size"])
+        except BagError as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        if limits != self._split_limits:
+            self._writer.set_split_limits(limits["max_bag_duration"] * 1_000_000_000, limits["max_bag_size"])
+            self._split_limits = limits
+            self.get_logger().info(f"bag {self.bag_path}: {_split_text(**limits)} from the next message on")
         for parameter in parameters:
             if parameter.name == "flush_interval":
                 self._writer.flush_interval = float(parameter.value)
@@ -284,7 +316,9 @@ class CycleRecorder(Node):
             return
         counts = self._writer.writer.topic_counts()
         summary = ", ".join(f"{name} {count}" for name, count in counts.items()) or "no topics"
-        text = (f"bag {self.bag_path} closed: {self._writer.writer.message_count} messages ({summary}); "
+        files = self._writer.writer.file_count
+        text = (f"bag {self.bag_path} closed: {self._writer.writer.message_count} messages ({summary}) in "
+                f"{files} file{'s' if files != 1 else ''}; "
                 f"dropped {self._writer.dropped}"
                 + (f", {self._writer.late} arrived after the stop" if self._writer.late else ""))
         if self.context.ok():
@@ -295,6 +329,12 @@ class CycleRecorder(Node):
     def destroy_node(self):
         self.close()
         return super().destroy_node()
+
+
+def _split_text(max_bag_duration: int, max_bag_size: int) -> str:
+    limits = ([f"{max_bag_duration} s"] if max_bag_duration else []) + \
+             ([f"{max_bag_size} bytes"] if max_bag_size else [])
+    return f"a new file every {' or '.join(limits)}" if limits else "one file, no split"
 
 
 def main(args: list[str] | None = None) -> int:
