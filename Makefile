@@ -21,8 +21,10 @@ bench: setup
 
 # Not in CI: Adept cycles for SOAK_MINUTES with every node's RSS and CPU sampled (tools/soak.py).
 SOAK_MINUTES ?= 30
+# SOAK_ARGS=--compare-unsplit: a second recorder without splitting beside the first
+SOAK_ARGS ?=
 soak: setup
-	@$(ENV) python tools/soak.py --minutes $(SOAK_MINUTES)
+	@$(ENV) python tools/soak.py --minutes $(SOAK_MINUTES) $(SOAK_ARGS)
 
 clean:
 	rm -rf build install log bench.json

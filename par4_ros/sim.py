@@ -96,7 +96,9 @@ def _recorded_topics() -> dict:
 
 
 def start_stack(out: pathlib.Path, namespace: str, job: str = "cycles",
-                sync_period: float | None = None, line: dict | None = None) -> list[ManagedProcess]:
+                sync_period: float | None = None, line: dict | None = None,
+                recorder: dict | None = None) -> list[ManagedProcess]:
+    """The stack's node processes, started; `recorder`: cycle_recorder parameters besides the output."""
     params = [str(config_path(name)) for name in CONFIG_FILES if config_path(name).exists()]
     overrides = {
         # Real-time bus: the bus process (drives/bus_process.py: SYNC, safety, simulated drives, no
@@ -107,6 +109,7 @@ def start_stack(out: pathlib.Path, namespace: str, job: str = "cycles",
     }
     if sync_period is not None:
         overrides["can_bridge"]["sync_period"] = sync_period
+    overrides["cycle_recorder"].update(recorder or {})
     nodes = NODES
     if job == "conveyor":
         nodes = NODES + ("conveyor_sim",)
