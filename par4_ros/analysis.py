@@ -245,6 +245,7 @@ class AnalysisResult:
     messages: int = 0                    # messages read
     plan_source: str = "joint_trajectory"  # or reference_pose, when no trajectory was recorded
     peak_buffered_samples: int = 0       # most samples the analysis held at once (bounded by a window)
+    storage_files: int = 1               # files of the bag (a split bag: several, read as one recording)
 
 
 def _topics(bag: BagReader, namespace: str | None) -> tuple[str, dict[str, str]]:
@@ -317,6 +318,7 @@ def analyze_stream(path: str | pathlib.Path, namespace: str | None = None, setti
         for outcome in stream.finish(bag.truncated):
             handle(outcome)
         truncated = bag.truncated
+        storage_files = len(bag.storage_files)
     runs = []
     for info in stream.runs or [RunInfo(0)]:
         summary = per_run.get(info.index, Summary()).as_dict()
@@ -331,7 +333,7 @@ def analyze_stream(path: str | pathlib.Path, namespace: str | None = None, setti
     return AnalysisResult(kept, summary, chosen_ns, total.alignment, runs, incidents, selector.traces(), arrays,
                           truncated, stream.t0 if stream.t0 is not None else math.nan, stream.messages,
                           "joint_trajectory" if "joint_trajectory" in topics else "reference_pose",
-                          stream.peak_buffered)
+                          stream.peak_buffered, storage_files)
 
 
 def analyze_bag(path: str | pathlib.Path, namespace: str | None = None, settings: AnalysisSettings | None = None,

@@ -107,6 +107,8 @@ def report_text(result, head=(), tail=(), skipped: int = 0) -> str:
     if skipped:
         lines.append(f"  ... {skipped} more cycles (every one in the table file)")
     lines += [_row_text(cycle, widths) for cycle in tail]
+    if result.storage_files > 1:
+        lines.append(f"split bag: {result.storage_files} files, read as one recording")
     if result.truncated:
         lines.append(f"unfinished bag: {result.truncated}")
     if result.incidents:

@@ -268,6 +268,7 @@ def test_killed_recorder_bag_analyses_like_the_original(ros, executor, tmp_path,
         files = bag.files()
     assert len(files) >= 3 if split else len(files) == 1
     assert [f.finished for f in files] == [True] * (len(files) - 1) + [False]
+    assert ours.storage_files == len(files)
     assert len(ours.cycles) == len(theirs.cycles) == 2
     for a, b in zip(ours.cycles, theirs.cycles):
         assert a.row() == pytest.approx(b.row(), nan_ok=True)

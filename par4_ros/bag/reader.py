@@ -281,6 +281,11 @@ class BagReader:
             self._reader = None
         self._open = False
 
+    @property
+    def storage_files(self) -> list[pathlib.Path]:
+        """The bag's storage files in the order they are read (a split bag's in recording order)."""
+        return list(self._files)
+
     # -- topics ----------------------------------------------------------------------------------
     def topics(self) -> list[TopicSummary]:
         self._require()

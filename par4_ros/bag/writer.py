@@ -3,11 +3,12 @@
 A bag is a directory holding `<name>_0.mcap` and `metadata.yaml` (rosbag2 metadata version 9,
 ros_distro jazzy); with a split limit (max_bagfile_duration_ns, max_bagfile_size: par4_ros.bag.split)
 it holds `<name>_0.mcap`, `<name>_1.mcap`, ..., each file self-contained (its schemas and channels
-written again, its own summary and chunk index) and listed in metadata.yaml. The MCAP file uses the `ros2` profile, one `ros2msg` schema per type with the full
-definition embedded (so ros2 bag, Foxglove, PlotJuggler and mcap's own readers decode par4_msgs types
-without the package installed), channel metadata `offered_qos_profiles` and `topic_type_hash`, and a
-`rosbag2` metadata record carrying the serialized bag metadata, as rosbag2_storage_mcap does.
-The MCAP records themselves are written by the `mcap` library.
+written again, its own summary and chunk index) and listed in metadata.yaml. The MCAP file uses the
+`ros2` profile, one `ros2msg` schema per type with the full definition embedded (so ros2 bag,
+Foxglove, PlotJuggler and mcap's own readers decode par4_msgs types without the package installed),
+channel metadata `offered_qos_profiles` and `topic_type_hash`, and a `rosbag2` metadata record
+carrying the serialized bag metadata, as rosbag2_storage_mcap does. The MCAP records themselves are
+written by the `mcap` library.
 
 metadata.yaml is written when the bag opens and again at every flush, so a recorder that is killed
 (SIGKILL, power loss) leaves a bag whose metadata and MCAP data hold everything up to the last flush;
