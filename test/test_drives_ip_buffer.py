@@ -6,6 +6,7 @@ drive that extrapolates (test_drives_extrapolation.py's harness) cannot know the
 The drive-level cases feed one SimulatedDrive SYNCs and records at chosen times on its own clock (no bus,
 no threads): deterministic, nothing timed."""
 import math
+import time
 
 import numpy as np
 import pytest
@@ -60,19 +61,21 @@ def torque_offset(drive, plan, when):
 
 def buffered_stream(drive, plan, seconds, lead=LEAD, missed=(), jitter=()):
     """A master feeding records ahead: after SYNC k, every record from the last one sent up to the one
-    the drive reaches at slot k + 2 + lead (slot j's record: the plan at j * PERIOD), none for a slot
-    already past (DriveMaster's rule). Missed SYNCs send nothing (the master's thread stalled)."""
+    the drive reaches at slot k + 2 + lead (slot j's record: the plan at j * PERIOD; DriveMaster's
+    rule). Missed SYNCs send nothing (the master's thread stalled)."""
     jitter = dict(jitter)
     now = [0.0]
     drive.clock = lambda: now[0]
-    last = None
+    last = 2  # the RPDO that enabled ip mode (after SYNC 0) carried slot 2's record, as the master's does
+    drive.pending_torque_offset = torque_offset(drive, plan, 2 * PERIOD)
+    drive._push_record(drive._counts(plan(2 * PERIOD)[0]))  # noqa: SLF001
     for k in range(1, int(seconds / PERIOD) + 1):
         if k in missed:
             continue
         now[0] = k * PERIOD + jitter.get(k, 0.0)
         drive.on_sync(now[0], lambda *_: None)
         now[0] += 1e-5  # the RPDOs right after the SYNC
-        first = k + 2 if last is None else max(last + 1, k + 2)
+        first = last + 1
         for j in range(first, k + 3 + lead):
             drive.pending_torque_offset = torque_offset(drive, plan, j * PERIOD)
             drive._push_record(drive._counts(plan(j * PERIOD)[0]))  # noqa: SLF001
@@ -198,6 +201,20 @@ def test_the_record_maps_into_an_rpdo_and_fills_the_fifo_in_order():
     assert drive.statusword() & cia402.SW_IP_ACTIVE
 
 
+def test_the_record_of_the_rpdo_that_enables_ip_mode_is_taken_at_the_next_sync():
+    """Off lock-step too: the first record is the first slot's (as a CSP drive latches the target of
+    the RPDO before a SYNC at that SYNC), so the drive plays each record at the slot the master sent it
+    for, and its buffer holds the lead plus one after the master's sends, not one more."""
+    drive = buffered_drive(lambda t: (0.6, 0.0, 0.0))
+    drive.clock = lambda: 0.0
+    drive._push_record(drive._counts(0.61))  # noqa: SLF001
+    drive._push_record(drive._counts(0.62))  # noqa: SLF001
+    drive.on_sync(PERIOD, lambda *_: None)
+    assert drive._counts(drive.segment_end) == drive._counts(0.61) and len(drive.ip_buffer) == 1  # noqa: SLF001
+    drive.on_sync(2 * PERIOD, lambda *_: None)
+    assert drive._counts(drive.segment_end) == drive._counts(0.62) and len(drive.ip_buffer) == 0  # noqa: SLF001
+
+
 def test_quick_stop_fault_and_disable_clear_the_buffer():
     """Records left when interpolation stops belonged to a motion that is over: a quick stop (its own
     ramp, the records ignored), a fault, or leaving operation enabled drops them, and a restart starts
@@ -253,6 +270,27 @@ def constant_speed(t):
     return 0.3 + 2.0 * t, 2.0, 0.0
 
 
+def test_after_an_underrun_the_drive_takes_each_record_at_the_slot_it_was_sent_for():
+    """60 ms without SYNC or RPDO (the lead is 20 ms): 20 slots pass without a record. The master then
+    sends every record from the last one sent on; the drive drops those of the slots it passed, so at
+    every SYNC after it the record taken is the one sent for that slot (never a stale one played late)."""
+    drive = buffered_drive(constant_speed, extrapolation_time=0.01)
+    taken = []
+    original = drive._next_record  # noqa: SLF001
+
+    def next_record(boundary, period):
+        original(boundary, period)
+        taken.append((round(boundary / PERIOD), drive._counts(drive.segment_end)))  # noqa: SLF001
+
+    drive._next_record = next_record  # noqa: SLF001
+    buffered_stream(drive, constant_speed, 0.4, missed=set(range(101, 131)))
+    assert drive.underrun_periods == drive.ip_buffer.late == 30 - LEAD
+    after = [(slot, counts) for slot, counts in taken if slot > 131]
+    assert len(after) > 50
+    for slot, counts in after:
+        assert counts == drive._counts(constant_speed((slot + 1) * PERIOD)[0]), slot  # noqa: SLF001
+
+
 def test_an_underrun_extrapolates_then_ramps_down_never_holds():
     """The records stop (a stall longer than the lead): after the last record the drive goes on at the
     records' speed for extrapolation_time, then slows down on the quick stop deceleration to rest; when
@@ -295,7 +333,9 @@ def test_drive_mode_and_lead_are_validated_in_one_line():
     assert master.buffer_lead_periods == round(params["ip_buffer_lead"] / params["sync_period"]) == 10
 
 
-BUFFERED = dict(drive_mode="ip_buffered", sim_lockstep=False, extrapolation_time=0.01)
+# (the longest lead and an extrapolation of 50 ms: the tests' SYNC thread runs at normal priority, niced,
+# on a loaded machine, and stalls of 20 ms happen; a stall beyond both mid-motion is a quick stop)
+BUFFERED = dict(drive_mode="ip_buffered", sim_lockstep=False, extrapolation_time=0.05, ip_buffer_lead=0.04)
 
 
 def _drives(master, sims):
@@ -311,6 +351,12 @@ def test_boot_sets_mode_7_and_the_input_buffer_and_streaming_fills_it_to_the_lea
             assert drive.ip_buffer.record_size == ip_buffer.RECORD_POSITION_TORQUE and drive.ip_buffer.enabled
         # (read under the master's lock: the SYNC thread's send and the drives' pop happen under it)
         assert wait_until(lambda: all(lead <= len(d.ip_buffer) <= lead + 2 for d in _drives(master, sims)))
+        fills = []
+        for _ in range(100):
+            with master.lock:  # between ticks, or between a SYNC (the drives took a record) and its RPDOs
+                fills += [len(d.ip_buffer) - d._records_owed for d in _drives(master, sims)]  # noqa: SLF001
+            time.sleep(0.0013)
+        assert max(fills) <= lead + 2, sorted(set(fills))
         assert all(d.ip_buffer.overflows == 0 for d in _drives(master, sims))
         assert not master.faults
 
@@ -328,7 +374,7 @@ def test_a_move_plays_through_the_buffers_to_its_end():
         end = _fast_move(master)
         assert wait_until(lambda: np.allclose([d.q for d in _drives(master, sims)], end, atol=2e-3), timeout=3.0)
         assert not master.faults and master.stats.clamped_setpoints == clamped
-        assert all(d.underrun_periods == 0 or d.ip_buffer.overflows == 0 for d in _drives(master, sims))
+        assert all(d.ip_buffer.overflows == 0 for d in _drives(master, sims))
 
 
 def test_missed_periods_up_to_the_lead_cost_nothing_beyond_it_quick_stop():
@@ -394,3 +440,25 @@ def test_sync_jitter_and_late_syncs_leave_the_records_on_the_drives_grid():
     drive = buffered_drive(jerk_phases)
     felt = felt_acceleration(*buffered_stream(drive, jerk_phases, 0.5, jitter=jitter))
     assert felt <= 1.02 * BUFFERED_BASELINE and drive.underrun_periods == 0, felt
+
+
+def test_a_stalled_sync_thread_mid_motion_is_covered_by_the_buffers_end_to_end():
+    """The SYNC thread itself held up mid-motion (the master's lock taken for 10 ms: no SYNC, no RPDO,
+    as a stall of the bus process): the drives play on from their buffers (40 ms ahead here, so this
+    machine's own stalls on top cannot empty them), the next tick refills them, nothing pauses."""
+    with bridge(enable=True, **BUFFERED) as (master, sims):
+        _fast_move(master, duration=1.0)
+        assert wait_until(lambda: master.player.active_at(master.clock()) is not None)
+        time.sleep(0.2)
+        drives = _drives(master, sims)
+        with master.lock:  # (underruns while the buffers filled, on a crawling machine, are not this test's)
+            missed, delay = master.stats.missed_periods, master.stats.playback_delay
+            underruns = [d.underrun_periods for d in drives]
+            time.sleep(0.012)
+        assert wait_until(lambda: master.stats.missed_periods >= missed + 4), (master.stats.missed_periods, missed)
+        assert master.stats.buffered_periods >= 4 and master.stats.playback_delay == delay
+        assert [d.underrun_periods for d in drives] == underruns
+        assert all(d.ip_buffer.overflows == 0 for d in drives)
+        assert wait_until(lambda: all(len(d.ip_buffer) >= master.buffer_lead_periods for d in drives), 3.0), (
+            [len(d.ip_buffer) for d in drives], master.faults)
+        assert not master.faults

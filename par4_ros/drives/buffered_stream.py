@@ -6,11 +6,14 @@ A mixin of DriveMaster (par4_ros.drives.master), next to StreamingMixin's SYNC l
   target is; each drive takes one record per interpolation period (0x60C2) on its own clock, locked
   to SYNC. After SYNC k the master sends every record from the last one sent up to slot k + 2 + lead,
   so the buffer holds `lead` periods ahead: a stall of the SYNC thread (no SYNC, no RPDO) up to the
-  lead costs the arm nothing, and the next tick sends the records it missed.
-- An underrun (a stall longer than the lead): the drive extrapolates (extrapolation_time), then ramps
-  down on its quick stop deceleration. No record is sent for a slot already past (the drive went on
-  without it), so the next record is the target of the slot it arrives for. Mid-motion, a stall beyond
-  lead plus extrapolation quick-stops (the drives are ramping down on their own).
+  lead costs the arm nothing, and the next tick sends the records it missed. A late RPDO costs nothing
+  either while the buffer holds the records before it (the FIFO keeps the order).
+- An underrun (a stall longer than the lead, or a late RPDO to an empty buffer: while enabling, one
+  record per tick): the drive extrapolates (extrapolation_time), then ramps down on its quick stop
+  deceleration; it drops the records of the slots it passed when they come (its FIFO in step with its
+  slot count), and the master sends every record, so the next one kept is the target of the slot it
+  was sent for. Mid-motion, a stall beyond lead plus extrapolation quick-stops (the drives are ramping
+  down on their own).
 - Records carry the torque feed-forward of their own period (0x60C4:05 = 6), not the RPDO's.
 - Not streaming (enabling, disabled, quick stop, homing): one record per tick at the usual time, as a
   CSP target; the drives clear their buffers whenever interpolation stops (halt, quick stop, fault,
@@ -62,8 +65,7 @@ class BufferedStreamMixin:
         lead = self.buffer_lead_periods if streaming else 0
         first = evaluation_time
         if streaming and self._record_time is not None:
-            behind = round((evaluation_time - self._record_time) / period) - 1  # slots past without a record
-            first = evaluation_time if behind > 0 else self._record_time + period
+            first = self._record_time + period  # every record, those of slots past too (see the docstring)
         count = round((evaluation_time + lead * period - first) / period) + 1
         records, trajectory = [], None
         kept = list(self._targets)  # _setpoints appends one entry per record; one per tick is kept (below)
@@ -99,7 +101,7 @@ class BufferedStreamMixin:
         """`skipped` missed periods with records ahead (caller holds the lock; see _missed). Mid-motion
         the buffers covered up to the lead, and an underrun beyond it up to the drives'
         extrapolation: the stream goes on on the bus clock (no pause; the next tick sends what was
-        missed, none for slots past). Longer: quick stop. Idle: the trajectory clock pauses, as CSP's."""
+        missed, every one: the drives drop those of slots they passed). Longer: quick stop. Idle: the trajectory clock pauses, as CSP's."""
         moving = self.mode == Mode.ENABLED and self.player.continuing(deadline)
         if not moving:
             self.player.shift(skipped * self.config.sync_period)

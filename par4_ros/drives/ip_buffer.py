@@ -15,8 +15,9 @@ AKD and Novanta drives document them: FIFO only, records counted in records):
 
 Records are consumed one per interpolation period (0x60C2) on the drive's own clock, its slot grid
 locked to SYNC (sim_drive.SimulatedDrive). A record counts from its arrival: at a slot before it
-came it is not there (an underrun). Overflowing records are dropped and counted (the master never
-sends more than its lead, checked against :02 at boot).
+came it is not there (an underrun), and the drive drops it when it comes (the FIFO stays in step with
+the slot count). Overflowing records are dropped and counted (the master never sends more than its
+lead, checked against :02 at boot).
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ class InterpolationBuffer:
         self._records: collections.deque = collections.deque()
         self.overflows = 0    # records dropped: buffer full
         self.dropped = 0      # records written while access was disabled
+        self.late = 0         # records of slots the drive passed without them (dropped by the drive)
 
     def reset(self) -> None:
         """Power-on or reset application: the objects' defaults, the buffer empty, access disabled."""

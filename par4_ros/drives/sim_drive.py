@@ -55,10 +55,17 @@ HEARTBEAT_WAKE = 0.01  # s: the longest the heartbeat thread sleeps
 MAX_CATCH_UP_S = 0.1  # longest gap the model integrates at once (a stalled master)
 JITTER_TOLERANCE = 0.5  # periods a segment is extrapolated when the next SYNC is late (no extrapolation)
 SLOT_LOCK = 0.05  # fraction of a SYNC's offset from its slot the drive's slot grid moves by (extrapolation)
-# ... in interpolated position mode, where the grid alone times the records: each move of it stretches a
-# segment (0.05 of a 0.3 ms jitter moved the speed reference by 0.75 %, felt as 6 % more acceleration);
-# 0.005 still follows a clock drift of 1000 ppm with less than 0.5 ms of phase
-BUFFERED_SLOT_LOCK = 0.005
+# The SYNC-locked grid of interpolated position mode (_lock_to_sync), where the grid alone times the
+# records. A master's SYNC is never early, only late by its jitter: the grid locks to the earliest
+# arrivals, so each SYNC finds its own boundary passed and the drive takes one record per SYNC, in step
+# with the master's count. An early SYNC pulls the grid half way at once; a late one by this fraction
+# only (0.05 of a 0.3 ms jitter moved the grid enough to stretch segments: 6 % more acceleration felt;
+# 0.005 follows a clock drift of 1000 ppm within 0.5 ms).
+SYNC_LOCK_EARLY = 0.5
+SYNC_LOCK_LATE = 0.005
+# SYNCs after NMT start over which the grid's phase is acquired: the earliest of (arrival - n periods) over
+# the n-th SYNC received (a missed SYNC only makes the later ones look later), before the lock above
+SYNC_ACQUISITION = 50
 # A SYNC up to this fraction of a period before a slot of the drive's grid is that slot's; one later, up
 # to a period late, is the slot before's: the master counts a SYNC as missed only a whole period late.
 SLOT_EARLY = 0.1
@@ -179,6 +186,7 @@ class SimulatedDrive:
         self.ip_active = False
         self.underrun_periods = 0         # slots that found the buffer empty (the reference extrapolated)
         self._slots_without_record = 0    # ... since the last record
+        self._records_owed = 0            # records of such slots not yet come (dropped when they do)
         self.clock = time.monotonic       # stamps a record's arrival (off lock-step)
         self.quick_stop_velocity = 0.0
         self.last_sync_time: float | None = None
@@ -186,6 +194,7 @@ class SimulatedDrive:
         # each SYNC (the remainder carries over). physics_time is where that clock stands.
         self.physics_time: float | None = None
         self.slot_time: float | None = None  # drive clock at the start of the current segment's slot
+        self.sync_grid: float | None = None  # a boundary of the SYNC-locked grid (_lock_to_sync)
         self.samples = None  # (times, q) of every sample_every-th loop step while recording, else None
         self.sample_every = 1
         self.sample_count = 0
@@ -374,6 +383,7 @@ class SimulatedDrive:
         self.nmt_state = NMT_PRE_OPERATIONAL
         send(0x700 + self.node_id, bytes([NMT_BOOTUP]))
         self.next_heartbeat = time.monotonic()
+        self.sync_grid = None
 
     # -- state machine ------------------------------------------------------------------------
     def apply_controlword(self, controlword: int) -> None:
@@ -407,7 +417,7 @@ class SimulatedDrive:
         self.ip_active = active
         self.ip_buffer.clear()
         self.slot_time = None
-        self._slots_without_record = 0
+        self._slots_without_record = self._records_owed = 0
         self.segment_end = self.segment_start = self.reference
         self.segment_velocity = self.planned_velocity = self.segment_acceleration = 0.0
         self.segment_jerk = self.acceleration_peak = 0.0
@@ -417,8 +427,13 @@ class SimulatedDrive:
         """A record (0x60C1:01, with the torque offset of the same RPDO if 0x60C4:05 says so) into the
         input buffer, stamped with its arrival on the drive's clock. While ip mode is inactive records are
         not kept (interpolation starts from an empty buffer; the master streams while enabling too)."""
-        if self.ip_active:
-            self.ip_buffer.push(-math.inf if self.lockstep else self.clock(), counts, self.pending_torque_offset)
+        if not self.ip_active:
+            return
+        while self._records_owed and len(self.ip_buffer) >= self.ip_buffer.actual_size:
+            self._records_owed -= 1  # a full buffer after an underrun: its oldest record is a slot's past
+            self.ip_buffer.late += 1
+            self.ip_buffer.pop()
+        self.ip_buffer.push(-math.inf if self.lockstep else self.clock(), counts, self.pending_torque_offset)
 
     def inject_fault(self, code: int, send: Callable[[int, bytes], None]) -> None:
         """A drive fault: fault reaction (power stage off, brake), FAULT, EMCY with `code`."""
@@ -469,8 +484,10 @@ class SimulatedDrive:
             return
         period = self.interpolation_period
         buffered = self.ip_active
+        if not self.lockstep:
+            boundary, adjustment = self._lock_to_sync(now, period)
         if buffered:
-            self._run_buffered(now, period)
+            self._run_buffered(now, period, *((boundary, adjustment) if not self.lockstep else (now, 0.0)))
         elif self.lockstep:
             self._integrate(period, period)  # the plant advances one period per SYNC, stalls of this process included
         else:
@@ -530,15 +547,36 @@ class SimulatedDrive:
         self.segment_elapsed = self.physics_time - self.slot_time
         self._begin_segment(previous_target, period, window, slots)
 
-    def _run_buffered(self, now: float, period: float) -> None:
+    def _lock_to_sync(self, now: float, period: float) -> tuple[float, float]:
+        """The drive's SYNC-locked grid, run from NMT operational on (a real drive's PLL locks before
+        interpolation starts): (this SYNC's boundary on the grid, the grid's adjustment by it). A SYNC
+        up to SLOT_EARLY of a period before a boundary is that boundary's, one later the boundary
+        before's (the master counts a SYNC as missed only a whole period late)."""
+        if self.sync_grid is None:
+            self.sync_grid, self._sync_phase, self._syncs_acquired = now, now, 0
+            return now, 0.0
+        if self._syncs_acquired < SYNC_ACQUISITION:
+            self._syncs_acquired += 1
+            earliest = min(self._sync_phase, now - self._syncs_acquired * period)
+            adjustment, self._sync_phase = earliest - self._sync_phase, earliest
+            self.sync_grid = earliest + math.floor((now - earliest) / period + 1e-9) * period
+            return self.sync_grid, adjustment
+        boundary = self.sync_grid + math.floor((now - self.sync_grid) / period + SLOT_EARLY) * period
+        offset = now - boundary
+        adjustment = (SYNC_LOCK_EARLY if offset < 0 else SYNC_LOCK_LATE) * offset
+        self.sync_grid = boundary + adjustment
+        return boundary, adjustment
+
+    def _run_buffered(self, now: float, period: float, boundary: float, adjustment: float) -> None:
         """Interpolated position mode: the loop runs up to `now` on the drive's clock, taking the next
         record from the input buffer at each boundary of its slot grid (one per interpolation period,
         whether a SYNC came or not: a SYNC or RPDO that is late or missing costs nothing while the
-        buffer holds records). The grid is locked to SYNC like a PLL: each SYNC moves it by SLOT_LOCK of
-        its offset from the nearest boundary (BUFFERED_SLOT_LOCK). An empty buffer at a boundary (or a record that arrived
+        buffer holds records). The grid is locked to SYNC (_lock_to_sync; `boundary` is this SYNC's on
+        it, `adjustment` what the SYNC moved it by). An empty buffer at a boundary (or a record that arrived
         after it) is an underrun: the reference goes on as extrapolated_speed says (the last records'
-        motion for extrapolation_time, then the quick stop deceleration down to rest), and the next
-        record is the target of the slot it arrives for, as a CSP drive that extrapolates takes it."""
+        motion for extrapolation_time, then the quick stop deceleration down to rest); the records of
+        the slots it passed are dropped when they come (_next_record), so the next one kept is the
+        target of the slot it was sent for, as a CSP drive that extrapolates takes it."""
         if self.lockstep:
             self._integrate(period, period)
             self._next_record(math.inf, period)
@@ -547,7 +585,9 @@ class SimulatedDrive:
         if self.physics_time is None or now - self.physics_time > MAX_CATCH_UP_S:
             self.physics_time = now - (period if self.physics_time is None else MAX_CATCH_UP_S)
         if self.slot_time is None:
-            self.slot_time = now  # interpolation starts: the first boundary is the next SYNC (its record comes after this one)
+            # interpolation started with the RPDO before this SYNC (its record is there): this SYNC's
+            # boundary is the first, as a CSP drive latches that RPDO's target at this SYNC
+            self.slot_time = boundary - period
         while self.slot_time + period <= now + 1e-9:
             boundary = self.slot_time + period
             # (the loop step nearest the boundary: the drive's interpolation starts on one of its ticks)
@@ -559,16 +599,21 @@ class SimulatedDrive:
         steps = max(0, int((now - self.physics_time) * INTERNAL_RATE_HZ + 1e-6))
         self._integrate(steps * h, period, steps)
         self.physics_time += steps * h
-        offset = now - self.slot_time
-        if offset > 0.5 * period:
-            offset -= period  # an early SYNC: the boundary ahead is its own
-        self.slot_time += BUFFERED_SLOT_LOCK * offset
+        self.slot_time += adjustment  # the boundaries ahead move with the grid
 
     def _next_record(self, boundary: float, period: float) -> None:
         record = self.ip_buffer.pop(boundary)
+        while record is not None and self._records_owed:
+            # The FIFO kept in step with the drive's slot count (as drives that synchronise their FIFO by
+            # counting SYNCs): the records of slots that passed without theirs are dropped, so the one
+            # taken is the record of this slot.
+            self._records_owed -= 1
+            self.ip_buffer.late += 1
+            record = self.ip_buffer.pop(boundary)
         if record is None:
             self.underrun_periods += 1
             self._slots_without_record += 1
+            self._records_owed += 1  # this slot's record, when it comes, is for a slot past: dropped
             return
         _, counts, torque = record
         previous_target = self.segment_end
