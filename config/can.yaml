@@ -16,6 +16,9 @@
     realtime_priority: 0        # SCHED_FIFO priority of the SYNC thread, e.g. 80 on the robot PC (needs
                                 # root or CAP_SYS_NICE; par4_sim and par4_sim.launch.py use 80;
                                 # falls back to normal scheduling with a warning); 0 = off
+    realtime_cpu: -1            # CPU all threads of the bus process run on (robot PC: a core kept free,
+                                # isolcpus; make bench pins the bus process and the floor's twin to one CPU);
+                                # -1 = any
     boot_timeout: 2.0           # s to wait for a drive's boot-up message after NMT reset communication
     sdo_timeout: 0.2            # s per SDO request during configuration
     heartbeat_period: 0.05      # s: heartbeat producer time written to each drive (0x1017)

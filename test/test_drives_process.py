@@ -169,3 +169,55 @@ def test_trajectories_with_the_full_torque_model_are_taken_in_the_order_they_cam
     assert answers["long"][0] == Code.SUCCESS and answers["short"][0] == Code.SUCCESS, answers
     assert wait_until(lambda: np.allclose(bus.commanded, short_move[1][-1], atol=1e-6), 5.0, step=0.05), \
         (bus.commanded, short_move[1][-1], long_move[1][-1])
+
+
+def _allowed_cpus(pid: int) -> dict[int, set[int]]:
+    """Per thread of process pid: the CPUs it may run on (/proc/PID/task/TID/status Cpus_allowed_list)."""
+    allowed = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{tid}/status", encoding="ascii") as status:
+            line = next(row for row in status if row.startswith("Cpus_allowed_list:"))
+        cpus = set()
+        for part in line.split(":", 1)[1].strip().split(","):
+            low, _, high = part.partition("-")
+            cpus.update(range(int(low), int(high or low) + 1))
+        allowed[int(tid)] = cpus
+    return allowed
+
+
+LAST_CPU = max(os.sched_getaffinity(0))
+
+
+@pytest.mark.parametrize("bus", [{"params": {"realtime_cpu": LAST_CPU}}], indirect=True)
+def test_realtime_cpu_puts_every_thread_of_the_bus_process_on_that_cpu(bus):
+    """realtime_cpu: the SYNC thread and every thread that may hold the interpreter lock it waits for
+    (receive, requests, heartbeat, watchdog) on the one CPU, those started after the set-up (SYNC at
+    open) included. One left on the other CPU makes the bus wait whenever the host stalls that CPU
+    while it holds the lock (measured: README, "The SYNC loop at 1 kHz")."""
+    allowed = _allowed_cpus(bus.pid)
+    # main (requests), watchdog, submissions, drives' heartbeat, receive, SYNC at least
+    assert len(allowed) >= 6, allowed
+    assert all(cpus == {LAST_CPU} for cpus in allowed.values()), allowed
+    assert f"all threads on CPU {LAST_CPU}" in "; ".join(bus.realtime)
+
+
+def test_without_realtime_cpu_the_bus_process_keeps_every_cpu():
+    client = BusClient(bridge_parameters())
+    try:
+        client.wait_started()
+        client.open()
+        assert all(cpus == os.sched_getaffinity(0) for cpus in _allowed_cpus(client.pid).values())
+    finally:
+        client.close()
+
+
+def test_a_cpu_that_is_not_there_is_said_and_the_bus_runs_on_any():
+    client = BusClient(bridge_parameters(realtime_cpu=1023))
+    try:
+        client.wait_started()
+        assert any(note.startswith("CPU 1023 not available") for note in client.realtime), client.realtime
+        client.open()
+        client.boot()
+        assert all(cpus == os.sched_getaffinity(0) for cpus in _allowed_cpus(client.pid).values())
+    finally:
+        client.close()

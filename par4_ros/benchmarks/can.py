@@ -109,11 +109,13 @@ print(worst, over, spun, fifo)
 """
 
 
-# The floor: a C twin of the SYNC schedule (issue 14). Same period, same SCHED_FIFO priority, the same
+# The floor: a C twin of the SYNC schedule (issue 14). Same period, SCHED_FIFO, the same
 # sleep-until-deadline, running at the same time as the stream; its lateness and missed periods are
-# what this machine allows any SYNC loop. argv: seconds, period, priority. Prints: p99 lateness (s),
-# missed periods, ticks, 1 if FIFO.
+# what this machine allows any SYNC loop. argv: seconds, period, priority, CPU (-1: any), the monotonic
+# time of a deadline of its schedule (0: a period from now; else the first one after now on that grid).
+# Prints: p99 lateness (s), missed periods, ticks, 1 if FIFO, longest lateness (s).
 _TWIN_C = r"""
+#define _GNU_SOURCE
 #include <sched.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -124,21 +126,26 @@ int main(int argc, char **argv) {
     if (argc < 4) return 2;
     double seconds = atof(argv[1]), period = atof(argv[2]);
     struct sched_param param = { .sched_priority = atoi(argv[3]) };
+    int cpu = argc > 4 ? atoi(argv[4]) : -1;
+    if (cpu >= 0) { cpu_set_t set; CPU_ZERO(&set); CPU_SET(cpu, &set); if (sched_setaffinity(0, sizeof set, &set)) return 3; }
     int fifo = param.sched_priority > 0 && sched_setscheduler(0, SCHED_FIFO, &param) == 0;
     long capacity = (long)(seconds / period) + 16, n = 0, missed = 0, k = 1;
-    double *late = malloc(capacity * sizeof(double)), start = now();
+    double *late = malloc(capacity * sizeof(double)), start = now(), longest = 0.0;
+    double grid = argc > 5 ? atof(argv[5]) : 0.0;
+    if (grid > 0.0) { double t = start; start = grid; while (start + period <= t) start += period; while (start > t) start -= period; }
     while (n < capacity) {
         double deadline = start + k * period;
         if (deadline - start > seconds) break;
         struct timespec t = { (time_t)deadline, (long)((deadline - (time_t)deadline) * 1e9) };
         clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &t, NULL);
         double lateness = now() - deadline;
+        if (lateness > longest) longest = lateness;
         if (lateness >= period) { long skipped = (long)(lateness / period); missed += skipped; k += skipped; lateness -= skipped * period; }
         late[n++] = lateness;
         k++;
     }
     qsort(late, n, sizeof(double), cmp);
-    printf("%.9f %ld %ld %d\n", n ? late[(long)(0.99 * (n - 1))] : 0.0, missed, n, fifo);
+    printf("%.9f %ld %ld %d %.9f\n", n ? late[(long)(0.99 * (n - 1))] : 0.0, missed, n, fifo, longest);
     return 0;
 }
 """
@@ -159,21 +166,32 @@ def _compile(source: str, directory: str, name: str) -> str | None:
 
 
 class FloorTwin:
-    """The C twin of one stream's SYNC schedule, running beside it (None figures without a compiler)."""
+    """The C twin of one stream's SYNC schedule, running beside it (None figures without a compiler).
 
-    def __init__(self, period: float, seconds: float, priority: int):
+    cpu: the CPU the bus process's threads run on (realtime_cpu), the twin then pinned there too: on this
+    VM the host stalls each virtual CPU on its own, so a twin on the other CPU measures stalls the stream
+    never met and misses the ones it did (side by side, unpinned: stalls at different times; pinned
+    together: the same stalls, to the millisecond). grid: the monotonic time of one of the stream's SYNCs
+    plus half a period: on one CPU at the same priority, a twin waking with the SYNC thread would queue
+    behind its tick (0.2-0.5 ms of the bus process's own work counted as the machine's); half a period
+    later the tick is done."""
+
+    def __init__(self, period: float, seconds: float, priority: int, cpu: int = -1, grid: float = 0.0):
         self._directory = tempfile.TemporaryDirectory(prefix="par4_twin_")
         binary = _compile(_TWIN_C, self._directory.name, "twin")
+        self.cpu = cpu
         self.process = None if binary is None else subprocess.Popen(
-            [binary, str(seconds), str(period), str(priority)], stdout=subprocess.PIPE, text=True)
+            [binary, str(seconds), str(period), str(priority), str(cpu), repr(grid)], stdout=subprocess.PIPE,
+            text=True)
 
     def result(self) -> dict | None:
         if self.process is None:
             return None
         try:
             out, _ = self.process.communicate(timeout=60)
-            p99, missed, ticks, fifo = out.split()
-            return {"p99_ms": float(p99) * 1e3, "missed": int(missed), "ticks": int(ticks), "fifo": fifo == "1"}
+            p99, missed, ticks, fifo, longest = out.split()
+            return {"p99_ms": float(p99) * 1e3, "missed": int(missed), "ticks": int(ticks), "fifo": fifo == "1",
+                    "max_ms": float(longest) * 1e3, "cpu": self.cpu}
         except (subprocess.SubprocessError, ValueError):
             self.process.kill()
             return None
@@ -261,11 +279,17 @@ def _sinusoids(q0: np.ndarray, seconds: float):
     return t, positions, velocities, accelerations
 
 
+def bench_cpu() -> int:
+    """The CPU the bus-process streams and their twins run on: the last one this process may use."""
+    return max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else -1
+
+
 def _stream_parameters(period: float, label: str, lockstep: bool = True) -> dict:
     params = factory.default_parameters()
     params["channel"] = f"bench_can_{label}_{int(1 / period)}hz_{os.getpid()}"
     params["sync_period"] = period
     params["realtime_priority"] = PROBE_PRIORITY  # as par4_sim runs it (SCHED_FIFO SYNC thread)
+    params["realtime_cpu"] = bench_cpu()  # the bus process only (the in-process reference ignores it)
     params["sim"] = dict(params["sim"], lockstep=lockstep)
     return params
 
@@ -429,7 +453,10 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         if code != 1:
             raise RuntimeError(f"trajectory rejected: {message}")
         start = bus.stats
-        floor = FloorTwin(period, seconds, PROBE_PRIORITY) if twin else None
+        floor = None
+        if twin:
+            _, sync_sent, _ = bus.sync_plan_time()  # (a SYNC's stamp: its deadline plus tens of microseconds)
+            floor = FloorTwin(period, seconds, PROBE_PRIORITY, cpu=params["realtime_cpu"], grid=sync_sent + period / 2)
         time.sleep(seconds / 2)
         before = bus.stats
         stopped, resumed = stop_this_process(stall)
@@ -624,7 +651,9 @@ def run() -> list[Figure]:
                                     drive_mode="ip_buffered" if label == "500hz" else "csp")
         reference = stream(period, seconds)
         floor = result["floor"]
-        note = (f"{seconds:.0f} s of Adept cycles in the bus process (SCHED_FIFO {PROBE_PRIORITY} where permitted), "
+        where = f"all its threads on CPU {bench_cpu()}" if bench_cpu() >= 0 else "on any CPU"
+        note = (f"{seconds:.0f} s of Adept cycles in the bus process (SCHED_FIFO {PROBE_PRIORITY} where permitted, "
+                f"{where}), "
                 f"4 simulated drives, physics on the wall clock, {result['ticks']} ticks; p50 {result['p50_ms']:.3f} ms, "
                 f"{result['stalls']} stalls (max {result['max_stall_ms']:.1f} ms), drive_mode {result['drive_mode']}: "
                 f"{result['buffered']} missed periods covered by the drives' input buffers, {result['extrapolated']} "
@@ -641,12 +670,15 @@ def run() -> list[Figure]:
                               f"the reference layout (one process), same seconds, same priority, run after the "
                               f"bus-process stream; floor then {_floor_text(reference['floor'])}"))
         if floor is not None:
+            pinned = f"on the bus process's CPU {floor['cpu']}" if floor["cpu"] >= 0 else "on any CPU"
             figures.append(Figure(f"can_{label}_floor_p99_late_ms", floor["p99_ms"], "ms",
                                   f"C twin of the SYNC schedule (clock_nanosleep to each deadline, "
-                                  f"{'SCHED_FIFO ' + str(PROBE_PRIORITY) if floor['fifo'] else 'normal scheduling'}) "
-                                  f"beside the bus-process stream: what this machine allows"))
+                                  f"{'SCHED_FIFO ' + str(PROBE_PRIORITY) if floor['fifo'] else 'normal scheduling'} "
+                                  f"{pinned}, its deadlines half a period after the SYNC thread's, so it does not queue "
+                                  f"behind its tick) beside the bus-process stream: what this machine allows on that CPU "
+                                  f"(the host stalls each virtual CPU on its own); longest lateness {floor['max_ms']:.1f} ms"))
             figures.append(Figure(f"can_{label}_floor_missed", float(floor["missed"]), "periods",
-                                  f"the C twin's missed periods beside the stream ({floor['ticks']} ticks)"))
+                                  f"the C twin's missed periods beside the stream ({floor['ticks']} ticks), same CPU"))
         if label == "500hz":
             figures.append(Figure("can_node_stall_missed", float(result["stall_missed"]), "periods",
                                   f"goal 0; missed by the bus while the node's process was stopped (SIGSTOP) for "

@@ -277,13 +277,20 @@ def _portable(error: BaseException) -> BaseException:
         return RuntimeError(f"{type(error).__name__}: {error}")
 
 
-def realtime_setup(priority: int) -> list[str]:
+def realtime_setup(priority: int, cpu: int = -1) -> list[str]:
     """What this process could get of a real-time set-up (said in one line on stderr).
 
     With a priority, every thread of this process runs SCHED_FIFO: the threads created from here on
     inherit priority - 1, and the SYNC thread raises itself to `priority` (streaming.py). All of them,
     not the SYNC thread alone: a thread of normal priority holding the GIL would be preempted by any
-    other process on the machine while the SYNC thread waits for that very GIL."""
+    other process on the machine while the SYNC thread waits for that very GIL.
+
+    With a cpu (>= 0), every thread of this process runs on that CPU: set here for the threads there are
+    (numpy's BLAS pool, started when it was imported) and before the bus's own start (threads inherit
+    the affinity of the thread that creates them). Measured on this VM: the host
+    stalls each virtual CPU on its own (bursts of about 3 ms on a 100 ms grid); an interpreter whose
+    threads are spread over both CPUs waits whenever either one is stalled while it holds the lock, and
+    the floor's twin on the other CPU does not see those stalls at all. On one CPU it meets that CPU's."""
     notes = [lock_memory()]
     if priority > 0:
         try:
@@ -291,6 +298,17 @@ def realtime_setup(priority: int) -> list[str]:
             notes.append(f"SCHED_FIFO: SYNC thread {priority}, the other threads {max(1, priority - 1)}")
         except (AttributeError, OSError) as error:
             notes.append(f"SCHED_FIFO {priority} not permitted ({error}): normal scheduling")
+    if cpu >= 0:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            for thread in os.listdir("/proc/self/task"):
+                try:
+                    os.sched_setaffinity(int(thread), {cpu})
+                except ProcessLookupError:
+                    pass  # ended meanwhile
+            notes.append(f"all threads on CPU {cpu}")
+        except (AttributeError, OSError, ValueError) as error:
+            notes.append(f"CPU {cpu} not available ({error}): threads on any CPU")
     return notes
 
 
@@ -310,7 +328,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     try:
         setup = connection.recv()
         from .master import BridgeConfig
-        notes = realtime_setup(BridgeConfig.from_parameters(setup["params"]).realtime_priority)
+        config = BridgeConfig.from_parameters(setup["params"])
+        notes = realtime_setup(config.realtime_priority, config.realtime_cpu)
         server = BusServer(connection, setup)
     except BaseException as error:  # noqa: BLE001 - said to the node, which reports it (in one line)
         try:

@@ -102,6 +102,10 @@ class BridgeConfig:
     feedforward: str = "actuator"
     quick_stop_deceleration: float = 500.0
     realtime_priority: int = 0  # SCHED_FIFO priority of the SYNC thread (0 = normal scheduling)
+    # The CPU every thread of the bus process runs on (-1: any). On a VM each virtual CPU is stalled by the
+    # host on its own, and an interpreter spread over two CPUs (SYNC on one, the receive thread holding the
+    # interpreter lock on the other) is stalled by both; on the robot PC, a core kept free (isolcpus).
+    realtime_cpu: int = -1
     following_error_periods: int = 2  # TPDO samples in a row the following error must persist (0x6066)
     # The bus (see README, can_bridge: "A real bus").
     nmt_broadcast: bool = False       # NMT to node 0 (every device on the bus) instead of each drive
@@ -134,7 +138,7 @@ class BridgeConfig:
         "boot_timeout": (0.05, 30.0), "sdo_timeout": (0.01, 5.0), "heartbeat_period": (0.005, 1.0),
         "heartbeat_timeout": (0.01, 5.0), "tpdo_stale_periods": (1, 100), "following_error_limit": (0.001, 0.5),
         "max_step_per_period": (0.0001, 0.2), "start_tolerance": (0.0, 0.2), "enable_timeout": (0.05, 10.0),
-        "quick_stop_deceleration": (10.0, 100000.0), "realtime_priority": (0, 99), "following_error_periods": (1, 100),
+        "quick_stop_deceleration": (10.0, 100000.0), "realtime_priority": (0, 99), "realtime_cpu": (-1, 1023), "following_error_periods": (1, 100),
         "master_node_id": (1, 127), "master_heartbeat_period": (0.0, 1.0), "master_heartbeat_timeout": (0.002, 10.0),
         "rpdo_timeout": (0.0, 10.0), "abort_connection_option": (0, 3), "quick_stop_option": (0, 8),
         "drive_limit_margin": (0.0, 0.5), "mode_switch_timeout": (0.01, 10.0), "homing_timeout": (0.1, 600.0),

@@ -53,7 +53,7 @@ from .identity import IdentifiedService, IdentifiedSubscription, identify
 
 # Changing these needs a new bus/boot: read-only while the node runs.
 STATIC = ("simulate", "interface", "channel", "bitrate", "node_ids", "sync_period", "busy_wait", "realtime_priority",
-          "boot_timeout", "sdo_timeout", "heartbeat_period", "publish_rate", "drive_state_rate",
+          "realtime_cpu", "boot_timeout", "sdo_timeout", "heartbeat_period", "publish_rate", "drive_state_rate",
           "diagnostics_rate", "joint_names", "base_frame", "tool_frame", "nmt_broadcast", "master_node_id",
           "master_heartbeat_period", "master_heartbeat_timeout", "rpdo_timeout", "abort_connection_option",
           "quick_stop_option", "drive_limits", "drive_limit_margin", "mode_switch_timeout", "trace_file",
@@ -87,6 +87,7 @@ DESCRIPTIONS = {
                     "is left to play (0 = never)",
     "busy_wait": "s spent spinning before each SYNC deadline (the rest sleeps), below sync_period",
     "realtime_priority": "SCHED_FIFO priority of the SYNC thread (needs CAP_SYS_NICE); 0 = normal scheduling",
+    "realtime_cpu": "CPU every thread of the bus process runs on (e.g. a core kept free with isolcpus); -1 = any",
     "following_error_periods": "TPDO samples in a row above following_error_limit before a quick stop",
     "enable_timeout": "s for the drives to reach OPERATION_ENABLED after `enable`",
     "quick_stop_deceleration": "rad/s^2 at the arm, written to the drives (0x6085)",
