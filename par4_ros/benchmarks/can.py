@@ -171,10 +171,11 @@ class FloorTwin:
     cpu: the CPU the bus process's threads run on (realtime_cpu), the twin then pinned there too: on this
     VM the host stalls each virtual CPU on its own, so a twin on the other CPU measures stalls the stream
     never met and misses the ones it did (side by side, unpinned: stalls at different times; pinned
-    together: the same stalls, to the millisecond). grid: the monotonic time of one of the stream's SYNCs
-    plus half a period: on one CPU at the same priority, a twin waking with the SYNC thread would queue
-    behind its tick (0.2-0.5 ms of the bus process's own work counted as the machine's); half a period
-    later the tick is done."""
+    together: the same stalls, to the millisecond). There it runs one priority above the SYNC thread, so
+    it never waits behind the bus process's own work (at the same priority it queues behind any SYNC
+    tick still running at its deadline; under load 15 it then missed 580 periods to the stream's 162);
+    and on a grid (the monotonic time of one of the stream's SYNCs plus half a period), so that it never
+    takes the CPU at the SYNC thread's deadlines."""
 
     def __init__(self, period: float, seconds: float, priority: int, cpu: int = -1, grid: float = 0.0):
         self._directory = tempfile.TemporaryDirectory(prefix="par4_twin_")
@@ -455,8 +456,9 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         start = bus.stats
         floor = None
         if twin:
-            _, sync_sent, _ = bus.sync_plan_time()  # (a SYNC's stamp: its deadline plus tens of microseconds)
-            floor = FloorTwin(period, seconds, PROBE_PRIORITY, cpu=params["realtime_cpu"], grid=sync_sent + period / 2)
+            _, sync_sent, _ = bus.sync_plan_time(time.monotonic())  # (a SYNC's stamp: its deadline plus tens of microseconds)
+            floor = FloorTwin(period, seconds, PROBE_PRIORITY + 1, cpu=params["realtime_cpu"],
+                              grid=sync_sent + period / 2)
         time.sleep(seconds / 2)
         before = bus.stats
         stopped, resumed = stop_this_process(stall)
@@ -673,9 +675,10 @@ def run() -> list[Figure]:
             pinned = f"on the bus process's CPU {floor['cpu']}" if floor["cpu"] >= 0 else "on any CPU"
             figures.append(Figure(f"can_{label}_floor_p99_late_ms", floor["p99_ms"], "ms",
                                   f"C twin of the SYNC schedule (clock_nanosleep to each deadline, "
-                                  f"{'SCHED_FIFO ' + str(PROBE_PRIORITY) if floor['fifo'] else 'normal scheduling'} "
-                                  f"{pinned}, its deadlines half a period after the SYNC thread's, so it does not queue "
-                                  f"behind its tick) beside the bus-process stream: what this machine allows on that CPU "
+                                  f"{'SCHED_FIFO ' + str(PROBE_PRIORITY + 1) if floor['fifo'] else 'normal scheduling'} "
+                                  f"{pinned}: one above the SYNC thread, so it never waits behind the bus process's own "
+                                  f"work, its deadlines half a period after the SYNC thread's) beside the bus-process "
+                                  f"stream: what this machine allows on that CPU "
                                   f"(the host stalls each virtual CPU on its own); longest lateness {floor['max_ms']:.1f} ms"))
             figures.append(Figure(f"can_{label}_floor_missed", float(floor["missed"]), "periods",
                                   f"the C twin's missed periods beside the stream ({floor['ticks']} ticks), same CPU"))
