@@ -175,8 +175,11 @@ def _allowed_cpus(pid: int) -> dict[int, set[int]]:
     """Per thread of process pid: the CPUs it may run on (/proc/PID/task/TID/status Cpus_allowed_list)."""
     allowed = {}
     for tid in os.listdir(f"/proc/{pid}/task"):
-        with open(f"/proc/{pid}/task/{tid}/status", encoding="ascii") as status:
-            line = next(row for row in status if row.startswith("Cpus_allowed_list:"))
+        try:
+            with open(f"/proc/{pid}/task/{tid}/status", encoding="ascii") as status:
+                line = next(row for row in status if row.startswith("Cpus_allowed_list:"))
+        except (FileNotFoundError, ProcessLookupError):
+            continue  # a thread that ended meanwhile (the bus process's boot request, ...)
         cpus = set()
         for part in line.split(":", 1)[1].strip().split(","):
             low, _, high = part.partition("-")
