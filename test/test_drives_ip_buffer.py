@@ -462,3 +462,14 @@ def test_a_stalled_sync_thread_mid_motion_is_covered_by_the_buffers_end_to_end()
         assert wait_until(lambda: all(len(d.ip_buffer) >= master.buffer_lead_periods for d in drives), 3.0), (
             [len(d.ip_buffer) for d in drives], master.faults)
         assert not master.faults
+
+
+def test_lockstep_drives_in_mode_7_play_a_move_with_one_record_per_sync():
+    """make run's and the tests' lock-step drives with drive_mode ip_buffered: mode 7, no record ahead
+    (they pause with this process), the move played to its end as in CSP."""
+    with bridge(enable=True, drive_mode="ip_buffered") as (master, sims):
+        assert master.buffer_lead_periods == 0
+        assert all(d.mode == cia402.MODE_IP and d.ip_active for d in _drives(master, sims))
+        end = _fast_move(master)
+        assert wait_until(lambda: np.allclose([d.q for d in _drives(master, sims)], end, atol=2e-3), timeout=3.0)
+        assert not master.faults and all(d.underrun_periods == 0 for d in _drives(master, sims))
