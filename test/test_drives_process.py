@@ -224,3 +224,42 @@ def test_a_cpu_that_is_not_there_is_said_and_the_bus_runs_on_any():
         assert all(cpus == os.sched_getaffinity(0) for cpus in _allowed_cpus(client.pid).values())
     finally:
         client.close()
+
+
+_HISTORY_LOOP = """
+import collections, gc, sys
+from par4_ros.drives import bus_process
+gc.collect()
+gc.freeze()
+if sys.argv[1] == "hook":
+    gc.callbacks.append(bus_process.freeze_young_survivors)
+
+class Sample:  # a tracked object per tick, as the master's Measurement history keeps 1024 of them
+    def __init__(self, tick):
+        self.tick, self.values = tick, [tick, tick + 1]
+
+history = collections.deque(maxlen=1024)
+trace = []  # and a record that grows (as the drives' arm trace): young collections keep coming
+for tick in range(30000):
+    history.append(Sample(tick))
+    trace.append([tick])
+print(len(gc.get_objects(generation=1)) + len(gc.get_objects(generation=2)))
+"""
+
+
+def test_after_each_collection_the_survivors_are_frozen_so_no_older_generation_builds_up():
+    """The bus process's gc hook (bus_process.freeze_young_survivors): a loop keeping a history of
+    tracked objects leaves nothing in generations 1 and 2 for a collection of theirs to scan (counted
+    objects, not time); without the hook the same loop leaves thousands there (1-2 ms per collection
+    in the SYNC thread at 1 kHz, a missed period each)."""
+    import subprocess
+    import sys
+
+    def older_objects(mode: str) -> int:
+        done = subprocess.run([sys.executable, "-c", _HISTORY_LOOP, mode], capture_output=True, text=True,
+                              timeout=60)
+        assert done.returncode == 0, done.stderr
+        return int(done.stdout.split()[-1])
+
+    assert older_objects("plain") > 1000  # the premise: the history piles up in the older generations
+    assert older_objects("hook") < 100

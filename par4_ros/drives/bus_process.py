@@ -4,8 +4,9 @@ simulating, the simulated drives, in a Python process of its own that imports no
 Why a process: in one interpreter the SYNC thread waits for the GIL behind rclpy, DDS callbacks,
 message conversion and whatever else the node's process runs; a slow callback, a garbage collection
 of the node's objects or a stopped node process then holds the bus. Here nothing but the bus runs:
-- gc: everything built at start-up is frozen (gc.freeze), so collections only look at the young
-  objects of the loop, never at the whole heap;
+- gc: everything built at start-up is frozen (gc.freeze), and so is whatever survives a young
+  collection from then on (freeze_young_survivors), so collections only ever look at the young
+  objects of the loop, never at the whole heap nor at the loop's histories;
 - memory locked (mlockall) and the SYNC thread SCHED_FIFO (`realtime_priority`) where the system
   permits it; where not, one line on stderr says so and the bus runs without;
 - SIGINT is ignored (Ctrl-C in a terminal reaches the whole process group): the node closes the bus
@@ -61,6 +62,21 @@ def lock_memory() -> str:
     except (OSError, AttributeError) as error:
         return f"memory not locked ({error})"
     return "memory locked"
+
+
+def freeze_young_survivors(phase: str, info: dict) -> None:
+    """gc callback: after each collection, what survived it is frozen, so no older generation ever holds
+    anything to scan (a collection of generation 1 or 2 then looks at no more than one of generation 0).
+
+    Measured at 1 kHz: the loop's histories (1024 Measurement objects, their tuples, the SYNC stamps)
+    survive young collections and piled up in generation 1, whose collection, every 2.7 s in whichever
+    thread allocates (the SYNC thread), took 1-2 ms: a missed period each time (8 of the 10 stalls
+    the floor's twin on the same CPU did not have in 38 s). Frozen objects are still freed by reference
+    counting when they die; what is given up is the collection of reference cycles that outlive a young
+    collection (a cycle becomes garbage at once, as a failed request's exception and its frame, and is
+    found by the next young collection unless one runs at that very moment)."""
+    if phase == "stop":
+        gc.freeze()
 
 
 def die_with_parent() -> None:
@@ -344,6 +360,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     # Everything built so far lives as long as the process: out of the collector's sight.
     gc.collect()
     gc.freeze()
+    gc.callbacks.append(freeze_young_survivors)
     connection.send((0, True, {"pid": os.getpid(), "note": server.note, "realtime": notes,
                      "joint_names": tuple(server.master.joint_names)}))
     server.serve()
