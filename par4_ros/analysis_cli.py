@@ -159,7 +159,14 @@ def _json_safe(value):
 
 
 class TableSink:
-    """Writes each cycle's row as it is found (cycles.csv or cycles.json), the rest at the end."""
+    """Writes each cycle's row as it is found (cycles.csv or cycles.json), the rest at the end.
+
+    A row waits for the trajectory node's own cycle time (cycle_metrics, published at the end of each
+    goal): until it is in, until a later run's cycle comes (its goal has ended, so its figures have too)
+    or until HELD_ROWS rows wait (a goal of more cycles, or a bag without cycle_metrics: written with
+    reported_cycle_time NaN, memory bounded)."""
+
+    HELD_ROWS = 10_000
 
     def __init__(self, out: pathlib.Path, fmt: str) -> None:
         out.mkdir(parents=True, exist_ok=True)
@@ -168,6 +175,7 @@ class TableSink:
         self._stream = open(self.path, "w", newline="", encoding="utf-8")
         self._csv = None
         self._count = 0
+        self._held: collections.deque = collections.deque()
         self._incidents = None
         if fmt == "json":
             self._stream.write('{"cycles": [\n')
@@ -178,6 +186,13 @@ class TableSink:
             self._incidents.writeheader()
 
     def cycle(self, report) -> None:
+        held = self._held
+        held.append(report)
+        while held and (math.isfinite(held[0].reported_cycle_time) or held[0].run < report.run
+                        or len(held) > self.HELD_ROWS):
+            self._write(held.popleft())
+
+    def _write(self, report) -> None:
         row = report.row()
         if self.fmt == "json":
             self._stream.write((",\n" if self._count else "") + json.dumps(_json_safe(row)))
@@ -196,6 +211,8 @@ class TableSink:
             self._incident_stream.flush()
 
     def close(self, result) -> None:
+        while self._held:
+            self._write(self._held.popleft())
         if self.fmt == "json":
             document = {"namespace": result.namespace, "alignment": result.alignment, "truncated": result.truncated,
                         "incidents": [i.row() for i in result.incidents], "runs": result.runs,

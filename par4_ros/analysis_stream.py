@@ -35,6 +35,7 @@ from __future__ import annotations
 import bisect
 import math
 import re
+import weakref
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -232,7 +233,11 @@ class CycleStream:
         self._pending: list[_Pending] = []
         self._open: tuple[int, int, float, float] | None = None   # run, index, start, planned
         self._superseded: tuple[int, int, float, float] | None = None   # open when the next one started
+        # The trajectory node's cycle_metrics come at the end of a goal, most after their cycles were
+        # measured: figures that came first wait in _metrics, reports measured first in _awaiting (weakly:
+        # a report the caller let go needs no figure).
         self._metrics: dict[tuple[int, int], dict] = {}
+        self._awaiting: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
         self._orders: dict[tuple, list[int]] = {}
         self._piece_cache: dict[tuple, tuple] = {}
         self._max_delay_seen = 0.0
@@ -322,9 +327,7 @@ class CycleStream:
             if kind == "cycle_events":
                 out.extend(self._event(item))
             elif kind == "cycle_metrics":
-                msg = item.message
-                run = len(self.runs) - 1
-                self._metrics[(run, int(msg.cycle_index))] = {"cycle_time": float(msg.cycle_time)}
+                self._reported(len(self.runs) - 1, int(item.message.cycle_index), float(item.message.cycle_time))
             else:
                 handlers[kind](item)
         self.now = max(self.now, int(batch.log_time_ns.max()) * 1e-9)
@@ -592,8 +595,13 @@ class CycleStream:
             out.extend(self._close_open("cut_off", "no CYCLE_END before the next run started"))
             for pending in self._pending:
                 pending.run_over = True
+            # Cycles of the run that just ended may still be measured (and their figures still come):
+            # only older runs' are let go.
+            ended = len(self.runs) - 1
+            for store in (self._metrics, self._awaiting):
+                for key in [key for key in store.keys() if key[0] < ended]:
+                    store.pop(key, None)
             self.runs.append(RunInfo(len(self.runs), start=stamp, planned_duration=float(msg.planned_duration)))
-            self._metrics.clear()
             return out
         run = self._run()
         if event in (CYCLE_START, CYCLE_END) and self.t0 is None:
@@ -741,8 +749,19 @@ class CycleStream:
             return self._incident(run, mark.index, problem[0], problem[1], mark.start)
         window.reported = self._metrics.pop((run, mark.index), {})
         t0 = self.t0 if self.t0 is not None else plan_mark.start
-        return measure_cycle(window, self.settings, self.torque_limits, self.kinematics, t0, alignment, steps,
-                             plan_mark)
+        measured = measure_cycle(window, self.settings, self.torque_limits, self.kinematics, t0, alignment, steps,
+                                 plan_mark)
+        if not window.reported:
+            self._awaiting[(run, mark.index)] = measured.report
+        return measured
+
+    def _reported(self, run: int, index: int, cycle_time: float) -> None:
+        """The trajectory node's figure of a cycle: into its report if measured already, else kept for it."""
+        report = self._awaiting.pop((run, index), None)
+        if report is not None:
+            report.reported_cycle_time = cycle_time
+        else:
+            self._metrics[(run, index)] = {"cycle_time": cycle_time}
 
     def _drive_trouble(self, mark: CycleMark) -> str:
         """Why the drives were not all in OPERATION_ENABLED during the cycle ('' if they were)."""

@@ -89,6 +89,12 @@ def _time(store, seconds: float):
     return Time(sec=total // 1_000_000_000, nanosec=total % 1_000_000_000)
 
 
+def reported_cycle_time(k: int) -> float:
+    """The cycle time the synthetic trajectory node reports for cycle k (cycle_metrics): distinct per
+    cycle, so a report joined to the wrong cycle shows."""
+    return 0.3 + 1e-4 * k
+
+
 def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0.004, namespace="/par4",
               extra_namespaces=(),
               storage="mcap", t_start=1000.0, gap=0.0, path_shape: SyntheticPath | None = None,
@@ -116,6 +122,7 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
     with Writer(path, version=9, storage_plugin=plugin) as writer:
         conns = {}
         types = {"cycle_events": "par4_msgs/msg/CycleEvent",
+                 "cycle_metrics": "par4_msgs/msg/CycleMetrics",
                  "joint_trajectory": "trajectory_msgs/msg/JointTrajectory",
                  "reference_pose": "geometry_msgs/msg/PoseStamped",
                  "joint_states": "sensor_msgs/msg/JointState",
@@ -149,6 +156,15 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
                 elif not (stopped and halt[0] < first):
                     code, message = (-14, "drive fault: halted") if halt is not None and halt[0] <= last else (1, "")
                     event(3, starts[last] + shape.period + 0.05, index_in_run[last], 0.0, code, message)
+                    # As the trajectory node does: every cycle's metrics at the end of the goal, just
+                    # before RUN_END (long after the first cycles could be measured).
+                    for k in range(first, last + 1):
+                        add("cycle_metrics", starts[last] + shape.period + 0.049, T["par4_msgs/msg/CycleMetrics"](
+                            header=Header(stamp=_time(store, starts[k]), frame_id=""), cycle_index=index_in_run[k],
+                            cycle_time=reported_cycle_time(k), planned_cycle_time=shape.period,
+                            peak_speed=0.0, peak_acceleration=0.0, peak_jerk=0.0, max_tracking_error=0.0,
+                            max_tool_tracking_error=0.0, overshoot=0.0, peak_torques=np.zeros(4),
+                            torque_limits=np.zeros(4)))
         for k, start in enumerate(starts):
             index = index_in_run[k]
             if stopped and k > halt[0]:

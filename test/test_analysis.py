@@ -13,7 +13,7 @@ from par4_ros.dynamics import Par4Dynamics
 from par4_ros.kinematics import Par4Kinematics
 from par4_ros.model import Par4Model
 
-from synthetic_run import measured_pose, plan_pose, write_run
+from synthetic_run import measured_pose, plan_pose, reported_cycle_time, write_run
 
 DELAY = 0.004
 BUMP = 0.002
@@ -424,6 +424,25 @@ def test_halt_mid_cycle_is_reported_and_left_out_of_the_statistics(tmp_path, kin
         assert result.summary[key] == pytest.approx(clean_pair.summary[key]), key
     assert result.summary["cycles_left_out"] == 1 and result.summary["stops"] == 1
     assert result.runs[0]["code"] == "DRIVE_FAULT" and result.runs[0]["cycles"] == 2
+
+
+def test_the_trajectory_nodes_cycle_times_reach_every_cycle_though_they_come_at_the_goals_end(tmp_path, kinematics):
+    """The trajectory node publishes cycle_metrics for all of a goal's cycles at its end, long after the
+    first cycles were measured (a soak's bag had reported_cycle_time NaN for 6119 of 6167 cycles): each
+    cycle gets its own figure, in the reports and in cycles.csv, whichever came first."""
+    path = tmp_path / "metrics"
+    write_run(path, kinematics, runs=[12, 3], delay=DELAY,
+              topics=("cycle_events", "cycle_metrics", "joint_trajectory", "joint_states"))
+    result = analyze_bag(path)
+    assert [(c.run, c.index) for c in result.cycles] == [(0, k) for k in range(12)] + [(1, k) for k in range(3)]
+    assert [c.reported_cycle_time for c in result.cycles] == \
+        pytest.approx([reported_cycle_time(k) for k in range(15)], abs=1e-12)
+    out = tmp_path / "report"
+    assert analyze_main([str(path), "--out", str(out), "--no-plots"]) == 0
+    rows = (out / "cycles.csv").read_text().splitlines()
+    column = rows[0].split(",").index("reported_cycle_time")
+    assert [float(row.split(",")[column]) for row in rows[1:]] == \
+        pytest.approx([reported_cycle_time(k) for k in range(15)], abs=1e-9)
 
 
 def test_halt_the_trajectory_node_did_not_notice_is_found_in_the_drive_states(tmp_path, kinematics, clean_pair):

@@ -132,6 +132,10 @@ def test_main_command_runs_cycles_records_and_analyses(tmp_path):
     column = {name: k for k, name in enumerate(header)}
     for row in rows:
         assert math.isclose(float(row[column["planned_cycle_time"]]), planned, rel_tol=1e-6)
+    # and each row carries the trajectory node's own cycle time of that cycle (cycle_metrics, which
+    # come at the goal's end, after the first cycles were measured)
+    assert [float(row[column["reported_cycle_time"]]) for row in rows] == \
+        pytest.approx([m.cycle_time for m in metrics], abs=1e-9)
     for name in ("overview.png", "cycle_first.png", "cycle_last.png"):   # par4-analyze's plots of a selection
         assert (tmp_path / "run" / "analysis" / name).stat().st_size > 10_000
     for metric in metrics:
