@@ -263,3 +263,15 @@ def test_after_each_collection_the_survivors_are_frozen_so_no_older_generation_b
 
     assert older_objects("plain") > 1000  # the premise: the history piles up in the older generations
     assert older_objects("hook") < 100
+
+
+def test_the_bus_process_runs_without_transparent_huge_pages(bus):
+    """numpy asks for huge pages for arrays of 4 MB and more; in the bus process a fault in one compacts
+    memory with the interpreter lock held (bus_process.no_huge_pages): the kernel says THP_enabled 0
+    for it."""
+    with open(f"/proc/{bus.pid}/status", encoding="ascii") as status:
+        fields = dict(line.split(":", 1) for line in status if ":" in line)
+    if "THP_enabled" not in fields:
+        pytest.skip("this kernel does not say (THP_enabled in /proc/PID/status since Linux 5.0)")
+    assert fields["THP_enabled"].strip() == "0"
+    assert "no transparent huge pages" in "; ".join(bus.realtime)

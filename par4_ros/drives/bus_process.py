@@ -79,6 +79,21 @@ def freeze_young_survivors(phase: str, info: dict) -> None:
         gc.freeze()
 
 
+def no_huge_pages() -> str:
+    """No transparent huge pages for this process (prctl PR_SET_THP_DISABLE): numpy asks for them
+    (madvise) for every array of 4 MB or more, and on this kernel (defrag: madvise) a page fault in such
+    an array compacts memory synchronously, with the interpreter lock held, and khugepaged collapses
+    pages in it: measured, 16 MB of huge pages in a streaming bus process, and khugepaged holding the
+    bus process's CPU for 1.09 ms in one of its stalls. Small pages cost the bus nothing it does."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.prctl(41, 1, 0, 0, 0) != 0:  # PR_SET_THP_DISABLE
+            return f"huge pages not disabled (prctl: {os.strerror(ctypes.get_errno())})"
+    except (OSError, AttributeError) as error:
+        return f"huge pages not disabled ({error})"
+    return "no transparent huge pages"
+
+
 def die_with_parent() -> None:
     """SIGTERM this process when the node's process ends (Linux prctl PR_SET_PDEATHSIG), a second line of
     defence behind the end of the connection."""
@@ -307,7 +322,7 @@ def realtime_setup(priority: int, cpu: int = -1) -> list[str]:
     stalls each virtual CPU on its own (bursts of about 3 ms on a 100 ms grid); an interpreter whose
     threads are spread over both CPUs waits whenever either one is stalled while it holds the lock, and
     the floor's twin on the other CPU does not see those stalls at all. On one CPU it meets that CPU's."""
-    notes = [lock_memory()]
+    notes = [lock_memory(), no_huge_pages()]
     if priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, priority - 1)))
