@@ -115,6 +115,22 @@ def test_a_robot_that_never_settles_still_fails_on_the_stamps(settings):
     assert outcome.code == Code.GOAL_TOLERANCE_VIOLATED, outcome.message
 
 
+def test_measurements_later_than_the_judging_window_say_so_not_a_goal_error(settings):
+    """joint_states that reach the node 2 s after their stamps (a starved bridge at load 15 published
+    them that late, seen in a fuzz pass) from a robot that settles exactly: no sample stamped after
+    the deadline comes within timing.state_timeout, so the end state is unknown. The answer said
+    GOAL_TOLERANCE_VIOLATED "final joint error 1.575e-06 rad above the goal tolerance 0.005 rad", a
+    statement that is false; it is TIMED_OUT naming the late measurements."""
+    line, execution = make_line(settings)
+    line.state_lag = 2.0
+    line.sleep(2.5)  # the late stream has begun
+    tolerances = Tolerances(settings.tolerances["path"], settings.tolerances["goal"], 0.5)
+    _, outcome, _ = run_cycles(settings, line, execution, 1, tolerances)
+    assert outcome.code == Code.TIMED_OUT, (outcome.code, outcome.message)
+    assert "above the goal tolerance" not in outcome.message, outcome.message
+    assert "no joint_states stamped after" in outcome.message, outcome.message
+
+
 def test_cancel_stops_jerk_limited_and_reports_the_completed_cycles(settings):
     line, execution = make_line(settings)
     line.cancel_at = line.t + settings.timing["start_delay"] + 2.5 * 0.3

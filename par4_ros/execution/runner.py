@@ -442,12 +442,13 @@ class Execution:
 
     def settle(self, timeline: Timeline, goal_tolerance: float, goal_time: float,
                record: Record, on_stamps: bool = True,
-               stopped_velocity: float = math.inf) -> tuple[float, float | None]:
+               stopped_velocity: float = math.inf) -> tuple[float, float | None, bool]:
         """Wait up to goal_time after the end for every joint to be within goal_tolerance of the final
         command, and (where joint_states carry velocities) every measured joint speed at most
         stopped_velocity: a goal's result means the robot is at rest, not passing through the tolerance
         (a servo's tail after a stop crept at 0.02 rad/s when its result came); returns (final error,
-        settle time or None).
+        settle time or None, whether a measurement stamped after the planned end was judged: False
+        when none came in time, so the end state is unknown, not outside the tolerance).
 
         The deadline is judged on the measurements' own stamps: a stall of this process (or of DDS)
         leaves the newest joint_states behind the clock, and judged on arrival a robot that settled in
@@ -480,15 +481,15 @@ class Execution:
                 if after.any() and inside[-1] and (speed is None or speed <= stopped_velocity):
                     outside = np.flatnonzero(~inside)
                     settle = float(record.t[outside[-1] + 1]) if outside.size else float(record.t[0])
-                    return error, settle
+                    return error, settle, True
                 if record.t[-1] > deadline:  # measured after the deadline, still outside: the verdict
-                    return error, None
+                    return error, None, True
             now = self.now()
             if now > deadline:  # past it with nothing measured after it: count this node's own time
                 waited += min(max(now - last_wall, 0.0), 0.015)
             last_wall = now
             if (waited > stale_margin if on_stamps else now > deadline) or self.closing:
-                return error, None
+                return error, None, bool(len(record.t)) and bool((record.tp >= timeline.end - 1e-9).any())
             self.sleep(0.005)
 
     def finish(self, timeline: Timeline, tolerances: Tolerances, record: Record,
@@ -500,9 +501,9 @@ class Execution:
         # goal_time_tolerance (1e9 s once left a goal uncancellable).
         goal_time = tolerances.goal_time if record.code == Code.SUCCESS else min(tolerances.goal_time,
                                                                                   STOP_SETTLE_MARGIN)
-        final_error, settle = self.settle(timeline, tolerances.goal, goal_time, record,
-                                          on_stamps=record.code == Code.SUCCESS,
-                                          stopped_velocity=tolerances.stopped_velocity)
+        final_error, settle, judged = self.settle(timeline, tolerances.goal, goal_time, record,
+                                                  on_stamps=record.code == Code.SUCCESS,
+                                                  stopped_velocity=tolerances.stopped_velocity)
         record.tp = self.feedback.delay_history.plan_times(record.t, record.tp)
         self.feedback.delay_history.stop()
         if record.code not in (Code.SUCCESS, Code.CANCELED):
@@ -513,7 +514,15 @@ class Execution:
                 end_stream()
         self.last_command = timeline.commanded(np.array([timeline.end]))[0]
         code, message = record.code, record.message
-        if code == Code.SUCCESS and settle is None:
+        if code == Code.SUCCESS and settle is None and not judged:
+            # Nothing measured after the planned end came in time (joint_states 2 s late from a starved
+            # bridge): the end state is unknown; the final error of the last sample is not a verdict.
+            newest = f"{timeline.end - float(record.tp[-1]):.3g} s before the planned end" if len(record.tp) else "none"
+            code = Code.TIMED_OUT
+            message = (f"no joint_states stamped after the planned end arrived within "
+                       f"timing.state_timeout ({self.settings.timing['state_timeout']:g} s) after the goal time "
+                       f"tolerance: measurements late (newest stamped {newest}); the end state is unknown{detail}")
+        elif code == Code.SUCCESS and settle is None:
             code = Code.GOAL_TOLERANCE_VIOLATED
             speed = self.feedback.speed()
             if final_error <= tolerances.goal and speed is not None and speed > tolerances.stopped_velocity:
