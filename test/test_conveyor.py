@@ -421,3 +421,33 @@ def test_a_plan_slowed_by_a_stall_does_not_shut_the_job_out_for_good(settings):
     assert proposal is None and [o.reason for o in job.outcomes] == ["left the pick window before the robot was free"]
     job, proposal = propose_with(LATENCY_MEMORY + 0.5)  # long ago: planned as usual
     assert proposal is not None and proposal.record[0].id == "mid" and not job.outcomes
+
+
+@pytest.mark.parametrize("section, key, value", [
+    ("place", "pitch", [0.0]),                           # one number: IndexError took the trajectory node down
+    ("place", "pitch", [math.nan, 0.05]),
+    ("place", "pitch", [1e308, 1e308]),                  # overflowed to infinite tray cells
+    ("place", "pitch", [0.05, 0.05, 0.05]),
+    ("place", "origin", [math.nan, 0.1525, -0.875]),
+    ("place", "origin", [1e308, 0.1525, -0.875]),
+    ("place", "yaw", math.nan),
+    ("place", "pitch", 0.05),                            # a number where a tray needs two
+    ("infeed", "direction", math.inf),
+    ("infeed", "width", math.nan),
+    ("infeed", "origin", [1e308, 0.0, -0.875]),
+    (None, "part_height", math.nan),
+    (None, "lookahead", -1.0),
+    (None, "lookahead", math.nan),
+])
+def test_a_bad_conveyor_setting_is_a_config_error_naming_it(section, key, value):
+    """Found by `ros2 param set /trajectory conveyor.place.pitch [0.0]` (a fuzz pass of every parameter):
+    the node's parameter callback only turns ConfigError into a refusal, so anything else ended the
+    trajectory node. Every bad value is a ConfigError that names the setting."""
+    from par4_ros.config import ConfigError
+
+    params = load_parameters(_SOURCE_CONFIG / "conveyor.yaml")
+    conveyor = params["conveyor"]
+    (conveyor[section] if section else conveyor)[key] = value
+    with pytest.raises(ConfigError) as error:
+        ConveyorConfig.from_parameters(params)
+    assert key in str(error.value) and "\n" not in str(error.value), str(error.value)

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..codes import Code
 from ..config import ConfigError
+from ..goal_fields import POSITION_RANGE
 
 
 @dataclass(frozen=True)
@@ -144,6 +145,30 @@ class PlaceTargets:
             self.used = key + 1
 
 
+def _setting(name: str, value, low: float, high: float) -> float:
+    """value as a finite float within [low, high], else ConfigError naming the setting."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"{name}: expected a number, got {value!r}") from error
+    if not (math.isfinite(number) and low <= number <= high):
+        raise ConfigError(f"{name}: expected a finite number in [{low:g}, {high:g}], got {number:g}")
+    return number
+
+
+def _coordinates(name: str, value, count: int) -> np.ndarray:
+    """count finite coordinates (m) within goal_fields.POSITION_RANGE, else ConfigError naming the setting
+    (a tray's cells are origin + index * pitch: 1e308 overflowed to infinite cells)."""
+    try:
+        array = np.array(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"{name}: expected {count} numbers, got {value!r}") from error
+    low, high = POSITION_RANGE
+    if array.shape != (count,) or not np.all(np.isfinite(array)) or np.any(array < low) or np.any(array > high):
+        raise ConfigError(f"{name}: expected {count} finite numbers within [{low:g}, {high:g}] m, got {value!r}")
+    return array
+
+
 @dataclass(frozen=True)
 class GripperTiming:
     activation: float = 0.035   # s from the grip command to the part held (vacuum built up)
@@ -172,15 +197,16 @@ class ConveyorConfig:
         for name in names:
             section = dict(conveyor.get(name, {}))
             try:
-                origin = np.array(section["origin"], dtype=float)
+                origin = _coordinates(f"conveyor.{name}.origin", section["origin"], 3)
                 window = tuple(float(v) for v in section["window"])
-                belt = Belt(name, origin, float(section["direction"]), float(section["speed"]), window,
-                            float(section.get("width", 0.2)))
+                belt = Belt(name, origin, _setting(f"conveyor.{name}.direction", section["direction"], -2 * math.pi, 2 * math.pi),
+                            float(section["speed"]), window,
+                            _setting(f"conveyor.{name}.width", section.get("width", 0.2), 0.0, 2.0))
             except (KeyError, TypeError, ValueError) as error:
+                if isinstance(error, ConfigError):
+                    raise
                 raise ConfigError(f"conveyor.{name}: needs origin [x, y, z], direction, speed, window "
                                   f"[upstream, downstream] ({error})") from error
-            if origin.shape != (3,) or not np.all(np.isfinite(origin)):
-                raise ConfigError(f"conveyor.{name}.origin: expected 3 finite numbers, got {section['origin']}")
             if not (math.isfinite(belt.speed) and 0 <= belt.speed <= 5.0):
                 raise ConfigError(f"conveyor.{name}.speed: expected 0..5 m/s, got {belt.speed}")
             if len(window) != 2 or not window[0] < window[1]:
@@ -192,13 +218,13 @@ class ConveyorConfig:
             raise ConfigError(f"conveyor.pick_belt: '{pick_belt}' is not one of the belts {names}")
         place = dict(conveyor.get("place", {}))
         kind = str(place.get("kind", "tray"))
-        yaw = float(place.get("yaw", 0.0))
+        yaw = _setting("conveyor.place.yaw", place.get("yaw", 0.0), -2 * math.pi, 2 * math.pi)
         if kind == "tray":
-            origin = np.array(place.get("origin", [0.0, 0.1525, -0.875]), dtype=float)
+            origin = _coordinates("conveyor.place.origin", place.get("origin", [0.0, 0.1525, -0.875]), 3)
             rows, columns = int(place.get("rows", 1)), int(place.get("columns", 1))
-            pitch = np.array(place.get("pitch", [0.05, 0.05]), dtype=float)
-            if rows < 1 or columns < 1 or origin.shape != (3,):
-                raise ConfigError("conveyor.place: a tray needs origin [x, y, z], rows >= 1, columns >= 1")
+            pitch = _coordinates("conveyor.place.pitch", place.get("pitch", [0.05, 0.05]), 2)
+            if not (1 <= rows <= 1000 and 1 <= columns <= 1000):
+                raise ConfigError("conveyor.place: a tray needs rows and columns in [1, 1000]")
             cells = [np.array([origin[0] + c * pitch[0], origin[1] + r * pitch[1], origin[2], yaw])
                      for r in range(rows) for c in range(columns)]
             targets = PlaceTargets("tray", cells, yaw=yaw)
@@ -212,7 +238,8 @@ class ConveyorConfig:
             name = str(place.get("belt", ""))
             if name not in belts or name == pick_belt:
                 raise ConfigError(f"conveyor.place.belt: '{name}' must be a belt other than the pick belt")
-            targets = PlaceTargets("belt", belt=belts[name], pitch=float(place.get("pitch", 0.1)), yaw=yaw)
+            pitch = _setting("conveyor.place.pitch", place.get("pitch", 0.1), 1e-3, 10.0)
+            targets = PlaceTargets("belt", belt=belts[name], pitch=pitch, yaw=yaw)
         else:
             raise ConfigError(f"conveyor.place.kind: 'tray', 'poses' or 'belt', got '{kind}'")
         gripper = dict(conveyor.get("gripper", {}))
@@ -222,8 +249,9 @@ class ConveyorConfig:
         lift, clearance = float(conveyor.get("lift_height", 0.025)), float(conveyor.get("clearance_height", 0.005))
         if not 0 < clearance <= lift <= 0.2:
             raise ConfigError(f"conveyor: need 0 < clearance_height ({clearance}) <= lift_height ({lift}) <= 0.2")
-        return cls(belts, pick_belt, targets, timing, lift, clearance, float(conveyor.get("part_height", 0.0)),
-                   float(conveyor.get("lookahead", 0.25)))
+        return cls(belts, pick_belt, targets, timing, lift, clearance,
+                   _setting("conveyor.part_height", conveyor.get("part_height", 0.0), -0.5, 0.5),
+                   _setting("conveyor.lookahead", conveyor.get("lookahead", 0.25), 0.05, 10.0))
 
 
 def reason_for(code: Code) -> str:

@@ -154,6 +154,10 @@ class PickPlaceServer:
             config = ConveyorConfig.from_parameters(self._parameters(updates))
         except ConfigError as error:
             return SetParametersResult(successful=False, reason=f"rejected, keeping the last good settings: {error}")
+        except Exception as error:  # noqa: BLE001 - raised out of a parameter callback, it ends the node
+            self.node.get_logger().error(f"conveyor parameters {sorted(updates)}: {error!r}")
+            return SetParametersResult(successful=False, reason=f"rejected, keeping the last good settings: "
+                                                                f"internal error ({type(error).__name__})")
         self.config = config  # the next goal uses it
         return SetParametersResult(successful=True)
 
