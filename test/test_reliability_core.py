@@ -203,3 +203,17 @@ def test_an_aborted_goal_ends_its_stream():
                                    line.cancel_requested, lambda _: None)
     assert outcome.code == Code.TIMED_OUT
     assert getattr(line, "stream_ends", 0) == 1 and line.pieces[-1].kind == "stop"
+
+
+@pytest.mark.parametrize("center", [[1e308, 1e308, 1e308], [0.0, -11.0, -0.9], [0.0, 0.0, float("nan")]])
+def test_a_configured_cycle_centre_has_the_range_of_a_goals(center):
+    """`ros2 param set /trajectory cycle.center [1e308, 1e308, 1e308]` was taken (only finiteness was
+    checked): the configured centre has the range of a goal's, goal_fields.POSITION_RANGE."""
+    from par4_ros.config import ConfigError
+    from par4_ros.execution import Settings
+    from par4_ros.execution.settings import default_parameters
+
+    params = default_parameters()
+    params["cycle"] = {**params["cycle"], "center": center}
+    with pytest.raises(ConfigError, match="cycle.center"):
+        Settings.from_parameters(params)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from ..config import ConfigError, config_path, load_parameters
 from ..dynamics import DynamicParameters, Par4Dynamics
+from ..goal_fields import POSITION_RANGE
 from ..kinematics import Par4Kinematics
 from ..model import Par4Model
 from ..motion_check import MotionChecker
@@ -48,9 +49,10 @@ class Settings:
             raise ConfigError(error.message) from error
         cycle = dict(params.get("cycle", {}))
         center = cycle.get("center")
+        low, high = POSITION_RANGE  # as a goal's centre: 1e308 was taken (ros2 param set) and planned with
         if not isinstance(center, (list, tuple)) or len(center) != 3 or not all(
-                isinstance(v, (int, float)) and math.isfinite(v) for v in center):
-            raise ConfigError(f"cycle.center: expected 3 finite numbers (m), got {center!r}")
+                isinstance(v, (int, float)) and math.isfinite(v) and low <= v <= high for v in center):
+            raise ConfigError(f"cycle.center: expected 3 finite numbers within [{low:g}, {high:g}] m, got {center!r}")
         if not 0 < cycle["clearance_height"] <= cycle["lift_height"]:
             raise ConfigError(f"cycle.clearance_height ({cycle['clearance_height']}) must be in "
                               f"(0, lift_height = {cycle['lift_height']}]")
