@@ -83,6 +83,12 @@ def test_invalid_start_up_parameters_give_one_line_and_exit_code_2(tmp_path):
         ("kinematics", ["-p", "pose_input.norm_tolerance:=0.5"], "pose_input.norm_tolerance"),
         ("trajectory", ["-p", "motion.max_speed:=fast"], "motion.max_speed"),
         ("trajectory", ["-p", "tool_frame:=par4_base"], "tool_frame"),
+        # refused by the conveyor job, built after the node's joint_states loop had started: the loop's
+        # thread left running made the process abort (exit 134, "terminate called without an active
+        # exception") after the line
+        ("trajectory", ["--params-file", _params_file(tmp_path / "tray.yaml",
+                                                      {"conveyor": {"place": {"pitch": [0.0]}}})],
+         "conveyor.place.pitch"),
         ("can_bridge", ["--params-file", str(tmp_path / "missing.yaml")], "missing.yaml"),
         ("can_bridge", ["-p", "sync_period:=5.0"], "sync_period"),
         ("cycle_recorder", ["-p", "chunk_size:=1"], "chunk_size"),

@@ -512,6 +512,20 @@ def test_out_of_range_parameters_at_start_stop_the_node_with_a_message(ros):
     assert "clearance_height" in str(error.value)
 
 
+def test_a_conveyor_setting_refused_at_start_leaves_no_thread_serving_the_node(ros):
+    """The conveyor job is built after the node's joint_states DirectLoop has started; a bad conveyor
+    setting refused there (SystemExit, exit code 2) left that loop's thread running, and the process
+    aborted at exit in about 1 of 3 starts (exit 134, "terminate called without an active exception")."""
+    import threading
+
+    with pytest.raises(SystemExit) as error:
+        TrajectoryNode(namespace="bad_tray", parameter_overrides=[
+            Parameter("conveyor.place.pitch", value=[0.0])])
+    assert "conveyor.place.pitch" in str(error.value)
+    serving = [t.name for t in threading.enumerate() if t.name == "serve trajectory" and t.is_alive()]
+    assert not serving, serving
+
+
 def test_following_errors_mark_stale_joints_and_need_all_four_reported(ros):
     # The path error comes from the bridge's following errors: a joint whose drive_states are late is
     # left out (NaN) instead of replacing all four with joint_states against the plan.

@@ -347,8 +347,13 @@ class TrajectoryNode(Node):
         # The conveyor job (pick_place, part_detections, pick_events, gripper_command): nodes/pick_place.py.
         from .pick_place import PickPlaceServer
 
-        self._pick_place = PickPlaceServer(self, goal_callback=self._goal_rule("pick_place"),
-                                           cancel_callback=self._cancel_rule("pick_place"))
+        try:
+            self._pick_place = PickPlaceServer(self, goal_callback=self._goal_rule("pick_place"),
+                                               cancel_callback=self._cancel_rule("pick_place"))
+        except BaseException:  # a refused conveyor setting (SystemExit): the started loop must not outlive it
+            if self._states_loop is not None:
+                self._states_loop.stop()  # left running, it made the process abort at exit (134)
+            raise
         self.get_logger().info("trajectory ready (plan_cycle, run_cycles, move_to, pick_place; joint_states -> "
                                "joint_trajectory, reference_pose, cycle_events, cycle_metrics)")
 
