@@ -129,6 +129,9 @@ def test_measurements_later_than_the_judging_window_say_so_not_a_goal_error(sett
     assert outcome.code == Code.TIMED_OUT, (outcome.code, outcome.message)
     assert "above the goal tolerance" not in outcome.message, outcome.message
     assert "no joint_states stamped after" in outcome.message, outcome.message
+    # a bridge that lags may still play the goal: its end says nothing of it may play on (a next goal's
+    # trajectory was refused, starting 0.378 rad from where the lagging bridge still commanded)
+    assert getattr(line, "stream_ends", 0) == 1
 
 
 def test_cancel_stops_jerk_limited_and_reports_the_completed_cycles(settings):

@@ -506,12 +506,6 @@ class Execution:
                                                   stopped_velocity=tolerances.stopped_velocity)
         record.tp = self.feedback.delay_history.plan_times(record.t, record.tp)
         self.feedback.delay_history.stop()
-        if record.code not in (Code.SUCCESS, Code.CANCELED):
-            # Aborted (the bridge or the joint_states stalled, a fault, a path violation): the stop may
-            # not have reached the bridge in time, so the goal's end says that nothing of it may play on.
-            end_stream = getattr(self.outputs, "end_stream", None)
-            if end_stream is not None:
-                end_stream()
         self.last_command = timeline.commanded(np.array([timeline.end]))[0]
         code, message = record.code, record.message
         if code == Code.SUCCESS and settle is None and not judged:
@@ -531,6 +525,13 @@ class Execution:
             else:
                 message = (f"final joint error {final_error:.4g} rad above the goal tolerance "
                            f"{tolerances.goal:.4g} rad{detail}")
+        if code not in (Code.SUCCESS, Code.CANCELED):
+            # Aborted (the bridge or the joint_states stalled, a fault, a path violation) or failed at its
+            # end (measurements late: a bridge that lags may still be playing the goal): the stop may not
+            # have reached the bridge in time, so the goal's end says that nothing of it may play on.
+            end_stream = getattr(self.outputs, "end_stream", None)
+            if end_stream is not None:
+                end_stream()
         return code, message, final_error, settle
 
     def event(self, event: Event, t: float, index: int = 0, planned: float = 0.0,
