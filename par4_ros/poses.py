@@ -95,3 +95,18 @@ def pose_to_x(x: float, y: float, z: float, qx: float, qy: float, qz: float, qw:
 def yaw_quaternion(phi: float) -> tuple[float, float, float, float]:
     """(x, y, z, w) of a rotation by phi about z (w >= 0 for |phi| <= pi)."""
     return 0.0, 0.0, math.sin(phi / 2), math.cos(phi / 2)
+
+
+ECHO_LIMIT = 64  # characters of a client's own text (a frame, names) repeated in an answer or a log line
+
+
+def echoed(text: str, limit: int = ECHO_LIMIT) -> str:
+    """A client's text as an answer repeats it, cut to limit characters (a 10,000-character frame_id
+    came back as a 10 kB message and log line)."""
+    text = str(text)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def unknown_frame(frame: str, base_frame: str) -> str:
+    """The one-line reason for a pose in a frame other than the base frame (or empty)."""
+    return f"unknown frame_id '{echoed(frame)}' (only '{base_frame}' or empty)"

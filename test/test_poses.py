@@ -58,3 +58,13 @@ def test_wrap_angle_and_yaw_quaternion_round_trip():
     for phi in (-math.pi + 1e-9, -1.0, 0.0, 0.3, math.pi):
         yaw, code, _ = quaternion_yaw(*yaw_quaternion(phi))
         assert code == Code.SUCCESS and yaw == pytest.approx(phi, abs=1e-12)
+
+
+def test_a_clients_long_text_is_cut_where_an_answer_repeats_it():
+    """A 10,000-character frame_id came back in a 10 kB message (and log line), 4 names of 10,000
+    characters in a 40 kB one: what an answer repeats of the client's text is cut, with its length."""
+    from par4_ros.poses import ECHO_LIMIT, unknown_frame
+
+    message = unknown_frame("x" * 10000, "par4_base")
+    assert len(message) < ECHO_LIMIT + 100 and "(10000 characters)" in message and "par4_base" in message
+    assert unknown_frame("world", "par4_base") == "unknown frame_id 'world' (only 'par4_base' or empty)"

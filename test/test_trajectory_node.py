@@ -518,12 +518,16 @@ def test_a_conveyor_setting_refused_at_start_leaves_no_thread_serving_the_node(r
     aborted at exit in about 1 of 3 starts (exit 134, "terminate called without an active exception")."""
     import threading
 
+    def serving():  # other tests' nodes of this module may be serving too
+        return [t for t in threading.enumerate() if t.name == "serve trajectory" and t.is_alive()]
+
+    before = serving()
     with pytest.raises(SystemExit) as error:
         TrajectoryNode(namespace="bad_tray", parameter_overrides=[
             Parameter("conveyor.place.pitch", value=[0.0])])
     assert "conveyor.place.pitch" in str(error.value)
-    serving = [t.name for t in threading.enumerate() if t.name == "serve trajectory" and t.is_alive()]
-    assert not serving, serving
+    left = [t for t in serving() if t not in before]
+    assert not left, left
 
 
 def test_following_errors_mark_stale_joints_and_need_all_four_reported(ros):

@@ -199,8 +199,8 @@ class ConveyorConfig:
             try:
                 origin = _coordinates(f"conveyor.{name}.origin", section["origin"], 3)
                 window = tuple(float(v) for v in section["window"])
-                belt = Belt(name, origin, _setting(f"conveyor.{name}.direction", section["direction"], -2 * math.pi, 2 * math.pi),
-                            float(section["speed"]), window,
+                direction = _setting(f"conveyor.{name}.direction", section["direction"], -2 * math.pi, 2 * math.pi)
+                belt = Belt(name, origin, direction, float(section["speed"]), window,
                             _setting(f"conveyor.{name}.width", section.get("width", 0.2), 0.0, 2.0))
             except (KeyError, TypeError, ValueError) as error:
                 if isinstance(error, ConfigError):

@@ -35,7 +35,8 @@ from ..codes import Code  # noqa: E402
 from ..config import ConfigError, flatten, unflatten  # noqa: E402
 from ..dynamics import PARAMETER_DESCRIPTIONS as DYNAMICS_DESCRIPTIONS  # noqa: E402
 from ..dynamics import PARAMETER_RANGES as DYNAMICS_RANGES  # noqa: E402
-from ..poses import DEFAULT_RULES, PoseRules, yaw_quaternion  # noqa: E402,F401 (yaw_quaternion: re-exported)
+from ..poses import DEFAULT_RULES, ECHO_LIMIT, PoseRules, echoed  # noqa: E402
+from ..poses import yaw_quaternion  # noqa: E402,F401 (re-exported)
 from .direct_loop import DirectLoop  # noqa: E402
 from ..memory_probe import probe_from_environment  # noqa: E402
 
@@ -215,7 +216,7 @@ def joints_from_state(names, positions, joint_names) -> tuple[list[float] | None
         index = {name: k for k, name in enumerate(names)}
         missing = [name for name in joint_names if name not in index]
         if missing:
-            return None, f"missing joints {missing} (names given: {names})"
+            return None, f"missing joints {missing} (names given: {echoed(repr(names), 4 * ECHO_LIMIT)})"
         if len(index) != len(names):
             return None, "duplicate joint names"
         q = [positions[index[name]] for name in joint_names]

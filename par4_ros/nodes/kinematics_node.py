@@ -32,6 +32,7 @@ from sensor_msgs.msg import JointState
 from par4_msgs.srv import AnalyzePose, SolveFK, SolveFKBatch, SolveIK, SolveIKBatch
 
 from ..codes import Code
+from ..poses import unknown_frame
 from ..config import ConfigError, load_parameters
 from ..dynamics import DynamicParameters
 from ..kinematics import Par4Kinematics, describe
@@ -161,7 +162,7 @@ class KinematicsNode(Node):
         """(x, y, z, phi) of a PoseStamped, or (None, code, message)."""
         frame = pose_stamped.header.frame_id
         if frame not in ("", model.base_frame):
-            return None, Code.FRAME, f"unknown frame_id '{frame}' (only '{model.base_frame}' or empty)"
+            return None, Code.FRAME, unknown_frame(frame, model.base_frame)
         return pose_to_x(pose_stamped.pose.position, pose_stamped.pose.orientation, self._rules)
 
     def _joints_from_state(self, state: JointState, model: Par4Model):

@@ -67,7 +67,7 @@ from ..goal_fields import FieldError, validate_goal
 from ..memory_probe import release_free_memory
 from ..motion_check import JointPlan
 from ..trajectory import CycleGeometry, PlanningError, ToolLimits
-from ..poses import DEFAULT_RULES, PoseRules
+from ..poses import DEFAULT_RULES, PoseRules, unknown_frame
 from .common import (POSE_INPUT_DEFAULTS, declare_config_parameters, error_code, nested_parameters, pose_rules,
                      pose_to_x, run_node, update_pose_rules, yaw_quaternion)
 from .direct_loop import DirectLoop, DirectLoopGroup, direct_loop_available
@@ -592,7 +592,7 @@ class TrajectoryNode(Node):
         elif kind == "move_to":
             frame = goal.target.header.frame_id
             if frame not in ("", settings.model.base_frame):
-                return f"FRAME: unknown frame_id '{frame}' (only '{settings.model.base_frame}' or empty)"
+                return "FRAME: " + unknown_frame(frame, settings.model.base_frame)
             poses = [("target", goal.target.pose)]
         for name, pose in poses:
             X, code, message = pose_to_x(pose.position, pose.orientation, self._rules)
@@ -689,7 +689,7 @@ class TrajectoryNode(Node):
         request = goal_handle.request
         frame = request.target.header.frame_id
         if frame not in ("", settings.model.base_frame):
-            raise GoalFailure(Code.FRAME, f"unknown frame_id '{frame}' (only '{settings.model.base_frame}' or empty)")
+            raise GoalFailure(Code.FRAME, unknown_frame(frame, settings.model.base_frame))
         target = pose_as_x(request.target.pose.position, request.target.pose.orientation, "target", self._rules)
         limits, scaling = self._limits_from_msg(request.limits, settings)
         lift = finite_nonnegative("lift_height", request.lift_height) or settings.cycle["lift_height"]
