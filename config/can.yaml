@@ -47,6 +47,10 @@
                                 # feed-forward a record of position and torque offset). csp until it is checked
     ip_buffer_lead: 0.02        # s [one period, 0.04] the setpoints go ahead in ip_buffered (below the
                                 # runner's 50 ms stop lead: a stop planned later than the records sent is refused)
+    sync_source: master         # master: the bus process's SYNC thread sends SYNC; kernel (drive_mode ip_buffered
+                                # only): a periodic task does (socketcan: the kernel's broadcast manager, immune
+                                # to this process's scheduling; virtual: python-can's thread), the master refills
+                                # the buffers after each SYNC it receives back (README "Kernel-sent SYNC")
     # -- a real bus (see README, can_bridge: "A real bus") --------------------------------------
     nmt_broadcast: false        # false: NMT commands addressed to each of our drives (a shared bus keeps
                                 # its other devices); true: to node 0, every device on the bus

@@ -55,6 +55,7 @@ from .buffered_stream import BUFFER_MARGIN, BufferedStreamMixin
 from .drive_setup import DriveSetup
 from .gripper import GripperOutputConfig, SwitchSchedule
 from .homing import HomingMixin
+from .kernel_sync import KernelSyncMixin, check_sync_source
 from .sdo import SdoChannel, SdoError
 from .streaming import RPDO_FORMAT, SYNC_COB_ID, StreamingMixin  # noqa: F401 (public names)
 from .supervision import SupervisionMixin
@@ -131,6 +132,10 @@ class BridgeConfig:
     # a missed SYNC period costs nothing while the buffer holds records; buffered_stream.py).
     drive_mode: str = "csp"
     ip_buffer_lead: float = 0.02  # s the records go ahead of the drives (ip_buffered)
+    # Who sends SYNC: master (the SYNC thread, stamped as it sends) or kernel (a periodic task,
+    # SocketCAN's broadcast manager; the master takes each SYNC's time from the frame it receives back
+    # and refills the buffers after it: kernel_sync.py).
+    sync_source: str = "master"
 
     # (lo, hi) ranges, also used for the ROS parameter descriptors.
     RANGES = {
@@ -192,6 +197,7 @@ class BridgeConfig:
         if config.drive_mode == "ip_buffered" and not 1 <= lead <= ip_buffer.MAX_BUFFER_SIZE - BUFFER_MARGIN:
             raise ConfigError(f"ip_buffer_lead: {config.ip_buffer_lead} s is {lead} sync periods, expected 1.."
                               f"{ip_buffer.MAX_BUFFER_SIZE - BUFFER_MARGIN}")
+        check_sync_source(config)
         if _interpolation_period_code(config.sync_period) is None:
             raise ConfigError(f"sync_period: {config.sync_period} s is not expressible as n * 10^-k s (n <= 255)")
         return config
@@ -222,7 +228,7 @@ class ActuatorTorqueModel:
         return self.inertia * qdd + self.viscous_friction * qd - self.gravity_torque * np.cos(q)
 
 
-class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, SupervisionMixin):
+class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, KernelSyncMixin, SupervisionMixin):
     """Boot, configure and stream four CiA 402 drives; see the module docstring."""
 
     def __init__(self, config: BridgeConfig, scaling: JointScaling, model: Par4Model,
@@ -600,6 +606,8 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, S
             with self.lock:
                 self.stats.unknown_frames += 1
             return
+        if cob_id == SYNC_COB_ID and self.kernel_sync:
+            return self._on_sync_frame(received)  # the periodic task's SYNC, received back (kernel_sync.py)
         function, node_id = cob_id & 0x780, cob_id & 0x7F
         drive = self._by_node.get(node_id)
         if drive is None or node_id == 0:

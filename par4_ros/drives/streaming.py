@@ -160,16 +160,19 @@ class StreamingMixin:
         if self._sync_thread is not None and self._sync_thread.is_alive():
             return
         self._sync_stop = threading.Event()
-        self._sync_thread = threading.Thread(target=self._sync_loop, name="can-master-sync", daemon=True)
+        # sync_source kernel: a periodic task sends SYNC, this thread refills the buffers (kernel_sync.py)
+        loop = self._refill_loop if self.kernel_sync else self._sync_loop
+        self._sync_thread = threading.Thread(target=loop, name="can-master-sync", daemon=True)
         self._sync_thread.start()
 
     def stop_sync(self) -> None:
+        self._stop_periodic_sync()  # first: no SYNC once the master stops (kernel_sync.py)
         if self._sync_thread is not None:
             self._sync_stop.set()
             self._sync_thread.join(timeout=2.0)
             self._sync_thread = None
 
-    def _sync_loop(self) -> None:
+    def _sync_thread_setup(self) -> None:
         # CPython hands the GIL over only every switch interval (5 ms by default), far longer than a
         # SYNC period: a waiting SYNC thread would miss periods behind the receive threads.
         if sys.getswitchinterval() > SWITCH_INTERVAL:
@@ -182,6 +185,9 @@ class StreamingMixin:
                 self._event(f"SYNC thread runs SCHED_FIFO priority {self.config.realtime_priority}")
             except (AttributeError, OSError) as error:
                 self._event(f"real-time priority not available ({error}); SYNC runs with normal scheduling")
+
+    def _sync_loop(self) -> None:
+        self._sync_thread_setup()
         period, busy = self.config.sync_period, self.config.busy_wait
         clock, stop = self.clock, self._sync_stop
         start = clock()
@@ -309,6 +315,10 @@ class StreamingMixin:
             except can.CanError as error:
                 self.stats.send_failures += 1
                 self.fault(f"SYNC send failed: {error}")
+        self._after_sync(stamp, evaluation_time, scheduled)
+
+    def _after_sync(self, stamp: float, evaluation_time: float, scheduled: float | None) -> None:
+        """The rest of a SYNC period once its SYNC is out at `stamp`: heartbeat, setpoints, RPDOs."""
         # The master's heartbeat (the drives consume it, 0x1016): from the SYNC thread, so a master
         # whose SYNC loop stops (frozen, killed) also stops its heartbeat, and the drives stop themselves.
         heartbeat = self.config.master_heartbeat_period

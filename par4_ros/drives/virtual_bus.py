@@ -26,6 +26,10 @@ class FastVirtualBus(VirtualBus):
                 self.queue = fast
 
     sent_at: float | None = None  # monotonic time of the latest send, as the frame went on the bus
+    # Receive queues get the frame before the receivers handling it inline (simulated drives, which
+    # answer a SYNC at once): a SYNC sent by a periodic task reaches the master's queue before the TPDOs
+    # answering it, as on a bus, where every node sees a frame at once and the answers follow it.
+    handlers_last = False
 
     def send(self, msg, timeout=None):
         self._check_if_open()
@@ -41,7 +45,10 @@ class FastVirtualBus(VirtualBus):
                                is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytes(msg.data),
                                channel=self.channel_id, is_rx=True)
         all_sent = True
-        for bus_queue in self.channel:
+        receivers = self.channel
+        if self.handlers_last:
+            receivers = sorted(receivers, key=lambda receiver: isinstance(receiver, _InlineReceiver))
+        for bus_queue in receivers:
             if bus_queue is self.queue and not self.receive_own_messages:
                 continue
             try:

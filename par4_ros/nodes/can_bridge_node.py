@@ -58,7 +58,7 @@ STATIC = ("simulate", "interface", "channel", "bitrate", "node_ids", "sync_perio
           "master_heartbeat_period", "master_heartbeat_timeout", "rpdo_timeout", "abort_connection_option",
           "quick_stop_option", "drive_limits", "drive_limit_margin", "mode_switch_timeout", "trace_file",
           "calibration_file", "command_sources", "node_timeout", "extrapolation_time", "drive_mode",
-          "ip_buffer_lead")
+          "ip_buffer_lead", "sync_source")
 # callers.*: who may call enable / reset_fault is no parameter any caller could change at run time.
 STATIC_PREFIXES = ("drives.", "sim.", "geometry.", "dynamics.", "callers.", "gripper_output.")
 # Services that power or move the robot or clear its faults: callers.<name> says who may call them.
@@ -96,6 +96,8 @@ DESCRIPTIONS = {
     "drive_mode": "csp (cyclic synchronous position) or ip_buffered (interpolated position mode with its input "
                   "buffer 0x60C4: setpoints sent ip_buffer_lead ahead)",
     "ip_buffer_lead": "s the setpoints go ahead of the drives in ip_buffered mode (a stall up to this costs nothing)",
+    "sync_source": "who sends SYNC: master (the bus process's SYNC thread) or kernel (a periodic task: SocketCAN's "
+                   "broadcast manager; needs drive_mode ip_buffered)",
     "drives.encoder_resolution": "counts per motor revolution, 4 integers > 0 (joint_0..joint_3)",
     "drives.gear_ratio": "motor revolutions per arm revolution, 4 values > 0",
     "drives.direction": "+1 or -1 per joint: sign of motor counts for positive joint angles",
