@@ -105,6 +105,9 @@ class KernelSyncMixin:
                 task.stop()
             except Exception:  # a bus already gone took the task with it
                 pass
+            thread = getattr(task, "thread", None)  # python-can's cyclic thread: out of its send first
+            if thread is not None and thread is not threading.current_thread():
+                thread.join(timeout=1.0)
             with self.lock:
                 self._event("periodic SYNC stopped")
         if bus is not None and bus is not self.bus:
