@@ -97,6 +97,8 @@ class KernelSyncMixin:
 
     def _stop_periodic_sync(self) -> None:
         """Stop the periodic SYNC (any thread, any number of times)."""
+        if self._sync_task is None and self._sync_task_bus is None:
+            return  # (master mode, or stopped already: no wait for the lock a joining caller may hold)
         with self.lock:
             task, bus = self._sync_task, self._sync_task_bus
             self._sync_task = self._sync_task_bus = None
