@@ -483,6 +483,43 @@ def test_an_oversized_request_is_refused_as_a_whole_before_any_work(setup):
     del AnalyzePose
 
 
+def test_a_request_beyond_the_interfaces_bound_never_leaves_the_client(setup):
+    """SolveIK/SolveFK bound their arrays (PoseStamped[<=10000]): a SolveIK of 1,000,001 PoseStamped held
+    the node for minutes and a GB while rclpy turned it into Python objects, before any check of the
+    node could run. Now the client's own serialisation refuses more than the bound (rclpy: RMWError;
+    KinematicsClient: a ValueError naming it), nothing reaches the node, which answers the next call;
+    the node's max_message_poses cannot exceed the bound; at the bound, served."""
+    from rclpy.parameter import Parameter
+
+    from par4_msgs.msg import ErrorCode
+    from par4_msgs.srv import SolveFK, SolveIK
+    from sensor_msgs.msg import JointState
+
+    from par4_ros.nodes.kinematics_client import KinematicsClient
+    from par4_ros.nodes.kinematics_node import MESSAGE_POSES_BOUND
+
+    node, client_node = setup
+    assert MESSAGE_POSES_BOUND == 10_000
+    too_many = {SolveIK: SolveIK.Request(poses=[pose(0, 0, -0.9)] * (MESSAGE_POSES_BOUND + 1)),
+                SolveFK: SolveFK.Request(joint_states=[JointState(position=[0.6] * 4)] * (MESSAGE_POSES_BOUND + 1))}
+    for srv_type, request in too_many.items():
+        client = client_node.create_client(srv_type, "solve_ik" if srv_type is SolveIK else "solve_fk")
+        assert client.wait_for_service(timeout_sec=5.0)
+        with pytest.raises(RuntimeError, match="failed to send request"):
+            client.call_async(request)
+        client_node.destroy_client(client)
+    with KinematicsClient(namespace=client_node.get_namespace(), timeout=30.0) as kinematics:
+        assert kinematics.wait_for_services()
+        with pytest.raises(ValueError, match=r"poses: 10001 elements exceed the interface's bound of 10000"):
+            kinematics.call(too_many[SolveIK])
+        q, code, _ = kinematics.solve_ik_one(0.0, 0.0, -0.9, 0.0)
+        assert code == ErrorCode.SUCCESS and np.all(np.isfinite(q))
+        answer = kinematics.solve_ik([pose(0, 0, -0.9)] * MESSAGE_POSES_BOUND)
+        assert [c.val for c in answer.codes] == [ErrorCode.SUCCESS] * MESSAGE_POSES_BOUND
+    assert not node.set_parameters([Parameter("max_message_poses", value=MESSAGE_POSES_BOUND + 1)])[0].successful
+    assert node.set_parameters([Parameter("max_message_poses", value=MESSAGE_POSES_BOUND)])[0].successful
+
+
 def test_analyze_pose_never_succeeds_with_non_finite_output(setup):
     """tool_velocity 1e300 answered SUCCESS with NaN accelerations: now refused with the field named;
     within the ranges, every number of a SUCCESS answer is finite."""

@@ -110,6 +110,7 @@ class KinematicsClient:
         client = self._clients.get(type(request))
         if client is None:
             raise TypeError(f"not a request of the kinematics services: {type(request).__name__}")
+        check_bounds(request)
         timeout = self.timeout if timeout is None else timeout
         with self._lock:
             if self._closed:
@@ -186,6 +187,17 @@ class KinematicsClient:
         if codes.size * 4 != size:  # the node refused the request as a whole (length, batch size)
             raise ValueError(status.message or "request rejected")
         return np.asarray(values, dtype=float).reshape(-1, 4), codes
+
+
+def check_bounds(request) -> None:
+    """ValueError naming the field and the bound where a request holds more than its interface allows
+    (SolveIK's PoseStamped[<=10000]): rclpy's own refusal, at serialisation, says only "Failed to
+    serialize ROS message"."""
+    for name, slot in zip(request.get_fields_and_field_types(), request.SLOT_TYPES):
+        bound = getattr(slot, "maximum_size", None)
+        if isinstance(bound, int) and len(getattr(request, name)) > bound:
+            raise ValueError(f"{type(request).__name__}.{name}: {len(getattr(request, name))} elements exceed "
+                             f"the interface's bound of {bound} (the *_batch services take up to 1e6 poses)")
 
 
 def _rows_of_four(values, name: str) -> np.ndarray:

@@ -46,16 +46,19 @@ MODEL_PREFIXES = ("geometry.", "limits.", "joint_names", "base_frame", "tool_fra
 
 # The model's ranges and descriptions are shared with the other nodes (common.SHARED_*); RANGES keeps
 # the model's for the importers of this module.
+# SolveIK/SolveFK bound their arrays (PoseStamped[<=10000]): a client's own message refuses more before
+# anything is sent, where the node could only refuse after rclpy had turned it all into Python objects.
+MESSAGE_POSES_BOUND = min(SolveIK.Request.SLOT_TYPES[0].maximum_size, SolveFK.Request.SLOT_TYPES[0].maximum_size)
 RANGES = {
     **{name: limits for name, limits in SHARED_RANGES.items() if name.startswith(MODEL_PREFIXES)},
     "max_batch_poses": (1, 10_000_000),
-    "max_message_poses": (1, 10_000_000),
+    "max_message_poses": (1, MESSAGE_POSES_BOUND),
     "tcp_pose_warn_period": (0.0, 3600.0),
 }
 DESCRIPTIONS = {
     "max_batch_poses": "largest batch solve_ik_batch/solve_fk_batch accept (poses or joint sets)",
-    "max_message_poses": "largest PoseStamped[]/JointState[] solve_ik/solve_fk accept (rclpy spends ~50 us "
-                         "per element before the node sees the request)",
+    "max_message_poses": "largest PoseStamped[]/JointState[] solve_ik/solve_fk accept, at most the interface's "
+                         f"bound ({MESSAGE_POSES_BOUND}: a client's message refuses more before sending)",
     "tcp_pose_warn_period": "s between repeated warnings about bad joint_states",
 }
 
