@@ -181,6 +181,10 @@ def test_enable_and_play_a_trajectory_from_the_topic(bridge_node):
 def test_fault_reported_in_diagnostics_and_recovered(bridge_node):
     node, client, channel = bridge_node
     assert wait_until(lambda: client.latest_position() is not None, 5.0)
+    from rcl_interfaces.msg import Log
+
+    logged = []
+    client.node.create_subscription(Log, "/rosout", logged.append, 100)
     assert client.call("enable").success
     node.sims.inject_fault(2, 0x2310)
 
@@ -192,6 +196,14 @@ def test_fault_reported_in_diagnostics_and_recovered(bridge_node):
             and drive.level == DiagnosticStatus.ERROR
 
     assert wait_until(error_reported, 3.0)
+    # and logged once, by the bridge, as it latched (not only at the next refused enable)
+    faults = node.master.faults
+    assert faults
+    def lines():
+        return [m.msg for m in logged if m.name.endswith("can_bridge") and m.msg.startswith("fault latched: ")]
+    assert wait_until(lambda: len(lines()) == len(faults), 3.0), ([m.msg for m in logged], faults)
+    assert sorted(lines()) == sorted(f"fault latched: {f} (the drives quick-stop; reset_fault clears it)"
+                                     for f in faults)
     assert wait_until(lambda: client.drive_states.get(2) and client.drive_states[2].last_emcy_code == 0x2310, 2.0)
     response = client.call("enable")
     assert not response.success and "reset_fault" in response.message

@@ -168,6 +168,7 @@ def bus_open_error(interface: str, channel: str, error: BaseException) -> str:
 class CanBridgeNode(Node):
     def __init__(self, **kwargs):
         super().__init__("can_bridge", **kwargs)
+        self._faults_logged: list[str] = []
         defaults: dict[str, Any] = {}
         # The robot model of par4.yaml (its pose_input rules are for the nodes that take poses)
         defaults.update({k: v for k, v in load_parameters(name="par4.yaml").items() if k != "pose_input"})
@@ -578,6 +579,7 @@ class CanBridgeNode(Node):
             snapshot = self.master.snapshot()
         except BusProcessGone as error:
             return self._bus_gone(error)
+        self._log_new_faults(snapshot["faults"])
         now = self.get_clock().now().to_msg()
         for k, (drive, alive) in enumerate(zip(snapshot["drives"], snapshot["heartbeat_ok"])):
             message = DriveState()
@@ -600,6 +602,14 @@ class CanBridgeNode(Node):
             message.playback_delay = float(snapshot["stream_delay"])
             message.trajectory_source = snapshot["playing_source"]
             self.drive_states_pub.publish(message)
+
+    def _log_new_faults(self, faults: list[str]) -> None:
+        """One error line per fault the bus latches (a quick stop the bus process decided on its own, such
+        as the ROS node silent, showed only in diagnostics and at the next refused enable)."""
+        for fault in faults:
+            if fault not in self._faults_logged:
+                self.get_logger().error(f"fault latched: {fault} (the drives quick-stop; reset_fault clears it)")
+        self._faults_logged = list(faults)
 
     def _publish_diagnostics(self) -> None:
         array = DiagnosticArray()
