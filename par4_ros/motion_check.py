@@ -211,7 +211,7 @@ class MotionChecker:
         period = self.period if period is None else float(period)
         if not math.isfinite(duration) or duration > self.max_duration:
             raise PlanningError(Code.INVALID_INPUT, f"the plan lasts {duration:.6g} s, more than the allowed "
-                                f"{self.max_duration:.6g} s (raise the limits, shorten dwell_time)")
+                                f"{self.max_duration:.6g} s (raise the limits, or shorten the dwell or the distance)")
         count = duration / period + 1
         if count > self.max_samples:
             raise PlanningError(Code.INVALID_INPUT, f"the plan needs {count:.6g} samples at {period:.3g} s, more "

@@ -653,9 +653,9 @@ class TrajectoryNode(Node):
         if geometry.touch_and_go:
             # One cycle repeated from rest would jump from zero to the touch-and-go acceleration at the
             # first pick and back at the last: never sent to the drives.
-            raise GoalFailure(Code.INVALID_INPUT, "touch_and_go cycles are planned (plan_cycle) but not run "
-                              "by run_cycles, which repeats one cycle from rest; use the core's "
-                              "plan_cycle(..., from_rest=True / to_rest=True) for the first and last cycle")
+            raise GoalFailure(Code.INVALID_INPUT, "touch_and_go cycles can be planned (plan_cycle service) "
+                              "but not run: run_cycles repeats one cycle from rest and would jump to the "
+                              "touch-and-go acceleration at the first pick; run them with touch_and_go false")
 
         def feedback(data: CyclesFeedback) -> None:
             goal_handle.publish_feedback(RunCycles.Feedback(
