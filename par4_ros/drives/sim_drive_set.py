@@ -115,12 +115,14 @@ class SimulatedDriveSet:
         with drive.lock:
             return list(drive.output_log)
 
-    def record_arms(self, on: bool = True, every: int = 1) -> None:
-        """Start (afresh) or stop recording the arms at each SYNC (arm_trace) and, off lock-step, at every
-        `every`-th step of each drive's own loop clock (arm_samples)."""
+    def record_arms(self, on: bool = True, every: int = 1, sync_trace: bool = True) -> None:
+        """Start (afresh) or stop recording the arms at each SYNC (arm_trace, unless sync_trace is False)
+        and, off lock-step, at every `every`-th step of each drive's own loop clock (arm_samples).
+        A trace not needed is better not kept: its tuples grow the interpreter's arenas in the SYNC
+        thread, and with memory locked each new 1 MiB arena costs 256 page faults (1-1.5 ms) in a tick."""
         from array import array
 
-        self._arm_trace = [] if on else None
+        self._arm_trace = [] if on and sync_trace else None
         for drive in self.drives.values():
             with drive.lock:
                 drive.samples = (array("d"), array("d")) if on else None
