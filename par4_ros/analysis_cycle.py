@@ -285,15 +285,31 @@ def snap_to_plan(estimate: float, pieces: Sequence[tuple[float, float]], period:
     return best
 
 
-def plan_clock_mark(mark: CycleMark, steps: DelaySteps | None, pieces) -> CycleMark:
-    """The mark on the plan's clock (the delay in force taken out, snapped to the plan)."""
+def plan_clock_mark(mark: CycleMark, steps: DelaySteps | None, pieces,
+                    follows: CycleMark | None = None) -> CycleMark:
+    """The mark on the plan's clock (the delay in force taken out, snapped to the plan).
+
+    follows: the previous cycle of the run on the plan's clock, if this one is its successor (the
+    next index, starting at the instant it ended: the trajectory node stamps both events alike). A
+    run's cycles follow each other without a pause on the plan, so this one starts where that one
+    ended. That holds whatever the stamps: they are the node's estimates of the wall time (the plan
+    time plus the delay it last heard of), seconds off while a starved bridge plays slower and slower
+    and the node, starved too, hears of it late; the delay in force at such a stamp belongs to
+    another part of the plan."""
     if steps is None:
         return mark
-    start = snap_to_plan(mark.start - float(steps.at(mark.start)), pieces, mark.planned_duration)
-    end = snap_to_plan(mark.end - float(steps.at(mark.end)), pieces, mark.planned_duration)
+    period = mark.planned_duration
+    if follows is not None:
+        start = follows.end
+    else:
+        start = snap_to_plan(mark.start - float(steps.at(mark.start)), pieces, period)
+    if follows is not None or abs((mark.end - mark.start) - period) <= 1e-6:
+        end = snap_to_plan(start + period, pieces, period)   # no pause between the stamps: a whole period
+    else:
+        end = snap_to_plan(mark.end - float(steps.at(mark.end)), pieces, period)
     if end <= start:
-        end = start + mark.planned_duration
-    return CycleMark(mark.index, start, end, mark.planned_duration)
+        end = start + period
+    return CycleMark(mark.index, start, end, period)
 
 
 def _wall_time(plan_time: float, p_meas: np.ndarray, d_meas: np.ndarray) -> float:
@@ -419,6 +435,13 @@ def coverage_problem(window: Window, mark: CycleMark, p_meas: np.ndarray, settin
         gap = largest_gap(t, mark.start, mark.end) if t.size else mark.end - mark.start
         inside = int(np.count_nonzero((t >= mark.start) & (t <= mark.end))) if t.size else 0
         if inside < 2:
+            before = t[t < mark.start]
+            if what == "joint_states" and before.size:
+                # The bridge's plan clock stopped short of it, or jumped past it (a new stream)
+                later = t[t > mark.end]
+                went_on = f", then went on at {later.min() - mark.end:.3f} s after its end" if later.size else ""
+                return kind_none, (f"never played: the bridge's plan clock got to {mark.start - before.max():.3f} s "
+                                   f"before the cycle's start{went_on} (a stop replaced it?)")
             return kind_none, f"no {what} samples within the cycle"
         if gap > limit:
             return "cut_off", f"{what} missing for {gap:.3f} s of the {mark.planned_duration:.3f} s cycle"
@@ -450,7 +473,8 @@ def measure_cycle(window: Window, settings: AnalysisSettings, torque_limits: np.
 
     # Measured cycle time: from the commanded start to the measured arrival at the end point.
     far_time = _far_end_time(plan_t[in_plan], plan_X[in_plan, :3], speed[in_plan])
-    horizon = window.horizon - (float(steps.at(window.horizon)) if steps is not None else 0.0)
+    # The search for the arrival goes as far past the end on the plan's clock as the marks give on theirs.
+    horizon = mark.end + (window.horizon - window.mark.end) if steps is not None else window.horizon
     arrived = _arrival(mark, plan_t, plan_X, p_meas, X_meas, far_time, horizon, delay, settings)
     cycle_time = float(p_meas[arrived] - mark.start) if arrived is not None else math.nan
     wall_start = _wall_time(mark.start, p_meas, d_meas)

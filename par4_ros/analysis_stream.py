@@ -244,6 +244,7 @@ class CycleStream:
         self._events_seen = 0
         self._cycles_in_run: dict[int, int] = {}
         self._last_start_in_run: dict[int, float] = {}
+        self._previous_cycle: dict[int, tuple[CycleMark, CycleMark]] = {}   # per run: its marks, on the plan's clock
         self.messages = 0
         self.peak_buffered = 0                # most samples held at once (all buffers): a window's worth
 
@@ -733,7 +734,12 @@ class CycleStream:
         if halted:
             return self._incident(run, mark.index, "interrupted", halted, mark.start)
         alignment, steps = alignment_of(window)
-        plan_mark = plan_clock_mark(mark, steps, window.pieces)
+        previous = self._previous_cycle.get(run)
+        follows = previous[1] if previous and previous[0].index + 1 == mark.index \
+            and abs(previous[0].end - mark.start) <= 1e-6 and previous[0].planned_duration == mark.planned_duration \
+            else None
+        plan_mark = plan_clock_mark(mark, steps, window.pieces, follows)
+        self._previous_cycle[run] = (mark, plan_mark)
         # Only marks on the plan's clock can be compared with the plan's own times (constant
         # alignment: the marks are the wall-clock estimates, off by the bridge's pauses).
         replaced = [] if steps is None else [

@@ -11,7 +11,9 @@ drive_states then) and the playback delay grows by it, so plan time p plays at w
 drive_states (4 drives, every 20 ms) then publish playback_delay d and each drive's following error
 (commanded on the bridge's clock minus actual), and cycle_events carry the trajectory node's estimate
 of the wall time (the delay known `estimate_lag` s earlier). `delay_field=False` writes drive_states
-of an older DriveState without playback_delay.
+of an older DriveState without playback_delay. `slow=(p_from, p_to, factor)` plays the plan times
+in [p_from, p_to) since t_start `factor` times slower (a starved bus process: a SYNC late at every
+step, the delay growing all along), as a stall after every 2 ms of plan, on top of `stalls`.
 
 Imperfect recordings: `runs` (cycles per run) adds RUN_START/RUN_END events and restarts the cycle
 index per run; `halt=(k, fraction)` stops the robot `fraction` into cycle k (0-based over the whole
@@ -100,10 +102,12 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
               storage="mcap", t_start=1000.0, gap=0.0, path_shape: SyntheticPath | None = None,
               topics=("cycle_events", "joint_trajectory", "joint_states"), stalls=(), estimate_lag=0.03,
               delay_field=True, runs=None, run_gap=0.3, halt=None, halt_unnoticed=False, cut=None,
-              record_from=None):
+              record_from=None, slow=None):
     """Write the bag; returns a dict of the ground truth the tests compare with."""
     shape = path_shape or SyntheticPath()
     store = typestore(delay_field)
+    if slow:
+        stalls = sorted((*stalls, *slow_playback(*slow)))
     clock = BridgeClock(t_start, stalls)
     if stalls and "drive_states" not in topics and "playback_time" not in topics:
         topics = (*topics, "drive_states")
@@ -251,6 +255,12 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
     return {"starts": starts, "shape": shape, "delay": delay, "bump": bump, "t_meas": t_meas,
             "X_meas": X_meas, "q_meas": q_meas, "p_meas": p_meas, "clock": clock, "t_drive": t_drive,
             "following_error": following, "halt_time": halt_time, "run_of": run_of, "index_in_run": index_in_run}
+
+
+def slow_playback(p_from, p_to, factor, step=0.002):
+    """Stalls that play [p_from, p_to) of plan `factor` times slower: a pause of (factor - 1) steps
+    after each step (half a millisecond off the 1 kHz grid of joint_states, as in the tests' STALLS)."""
+    return [(float(p) + 0.0005, (factor - 1.0) * step) for p in np.arange(p_from, p_to - 1e-9, step)]
 
 
 class BridgeClock:

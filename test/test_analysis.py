@@ -272,7 +272,7 @@ def _truth_per_cycle(truth, kinematics):
                     "tool_max": tool_error.max(), "tool_rms": np.sqrt(np.mean(tool_error ** 2)),
                     "cycle_time": p[arrived] - start, "wall_cycle_time": t[arrived] - wall_start,
                     "added": clock.added(start, end),
-                    "following": np.abs(truth["following_error"][drives]).max()})
+                    "following": np.abs(truth["following_error"][drives]).max() if drives.any() else np.nan})
     return out
 
 
@@ -353,6 +353,39 @@ def test_cycle_starts_snap_to_the_plan_despite_a_stale_estimate(stalled):
     assert mapped == pytest.approx(truth["starts"][1] - 0.012, abs=1e-6)
     assert [c.start for c in result.cycles] == pytest.approx(np.array(truth["starts"]) - truth["starts"][0],
                                                               abs=1e-9)
+
+
+def test_a_playback_slower_and_slower_is_measured_on_the_plan_clock(tmp_path, kinematics):
+    """A starved bus process plays cycles 1 and 2 at a quarter of the speed (the delay grows by
+    2.4 s over 0.8 s of plan) and the trajectory node, starved too, stamps its events with a delay
+    0.3 s of plan old: mapped back with the delay in force at the stamps, the marks of cycles 1 and 2
+    fall more than a quarter period off their cycles (where the analysis found cycle times of a few
+    tens of ms, overshoots of centimetres and cycles that never settled). The cycles follow each
+    other on the plan: what the robot did comes back, on both clocks."""
+    from par4_ros.analysis import delay_steps
+
+    path = tmp_path / "slow_run"
+    truth = write_run(path, kinematics, cycles=3, delay=LAG, slow=(0.3, 1.1, 4.0), estimate_lag=0.3,
+                      topics=("cycle_events", "joint_trajectory", "joint_states", "playback_time", "drive_states"))
+    clock, starts, period = truth["clock"], truth["starts"], truth["shape"].period
+    assert clock.total == pytest.approx(3 * 0.8, abs=0.01)
+    drive_t, drives = _arrays(path, "drive_states")
+    joint_t, _ = _arrays(path, "joint_states")
+    steps = delay_steps(drive_t, np.array([d.playback_delay for d in drives]), np.unique(joint_t))
+    event_t, events = _arrays(path, "cycle_events")
+    for k in (1, 2):
+        stamp = next(t for t, e in zip(event_t, events) if e.event == 1 and e.cycle_index == k)
+        assert abs(stamp - float(steps.at(stamp)) - starts[k]) > period / 4
+    result = analyze_bag(path)
+    assert result.incidents == [] and [c.index for c in result.cycles] == [0, 1, 2]
+    assert [c.start for c in result.cycles] == pytest.approx(np.array(starts) - starts[0], abs=1e-9)
+    for cycle, true in zip(result.cycles, _truth_per_cycle(truth, kinematics), strict=True):
+        assert cycle.cycle_time == pytest.approx(true["cycle_time"], abs=1e-6)
+        assert cycle.wall_cycle_time == pytest.approx(true["wall_cycle_time"], abs=1e-6)
+        assert cycle.playback_delay_added == pytest.approx(true["added"], abs=1e-6)
+        assert cycle.max_tool_tracking_error == pytest.approx(true["tool_max"], rel=1e-2)
+        assert cycle.overshoot < 1e-6
+    assert result.cycles[1].wall_cycle_time > 3 * period
 
 
 def test_stalled_run_compared_on_one_clock_shows_the_artefact(tmp_path, kinematics):
