@@ -25,7 +25,7 @@ motor limits (plus the measured effort, if recorded).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -329,6 +329,25 @@ def alignment_of(window: Window) -> tuple[str, DelaySteps | None]:
     return ALIGN_CONSTANT, None
 
 
+def without_replayed(window: Window, steps: DelaySteps | None) -> Window:
+    """The window without the samples whose plan time the bridge played again later.
+
+    A plan clock that goes back means the bridge re-timed the stream: a trajectory that reached it
+    late is played from its start, the delay grown by the wait, while the samples published during
+    the wait (the robot holding, the clock run on with the old delay) claimed those plan times. What
+    the robot did along the plan is the later playback."""
+    if steps is None or window.meas_t.size < 2:
+        return window
+    p = window.meas_t - steps.at(window.meas_t)
+    later = np.append(np.minimum.accumulate(p[::-1])[::-1][1:], np.inf)
+    keep = p < later
+    if keep.all():
+        return window
+    effort = window.meas_effort[keep] if window.meas_effort is not None else None
+    return replace(window, meas_t=window.meas_t[keep], meas_q=window.meas_q[keep], meas_X=window.meas_X[keep],
+                   meas_effort=effort)
+
+
 # ---------------------------------------------------------------------------------------------
 # Arrival and overshoot at end points
 def _approach(t_plan, X_plan, end_time, settings) -> tuple[np.ndarray, float, float, np.ndarray]:
@@ -521,4 +540,5 @@ def measure_cycle(window: Window, settings: AnalysisSettings, torque_limits: np.
 
 __all__ = ["ALIGN_CONSTANT", "ALIGN_PLAYBACK", "AnalysisError", "AnalysisSettings", "CycleMark", "CycleReport",
            "DelaySteps", "MeasuredCycle", "STANDARD_GRAVITY", "Window", "alignment_of", "coverage_problem",
-           "delay_steps", "largest_gap", "measure_cycle", "plan_clock_mark", "snap_to_plan", "tracking_delay"]
+           "delay_steps", "largest_gap", "measure_cycle", "plan_clock_mark", "snap_to_plan", "tracking_delay",
+           "without_replayed"]

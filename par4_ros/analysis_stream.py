@@ -43,7 +43,7 @@ import numpy as np
 
 from .analysis_cycle import (ALIGN_CONSTANT, AnalysisError, AnalysisSettings, CycleMark, DelaySteps,
                              MeasuredCycle, Window, alignment_of, coverage_problem, measure_cycle,
-                             plan_clock_mark)
+                             plan_clock_mark, without_replayed)
 from .bag import fastcdr
 
 _PLAYBACK_DELAY_FIELD = re.compile(r"^\s*float64\s+playback_delay\b", re.MULTILINE)
@@ -734,6 +734,7 @@ class CycleStream:
         if halted:
             return self._incident(run, mark.index, "interrupted", halted, mark.start)
         alignment, steps = alignment_of(window)
+        window = without_replayed(window, steps)
         previous = self._previous_cycle.get(run)
         follows = previous[1] if previous and previous[0].index + 1 == mark.index \
             and abs(previous[0].end - mark.start) <= 1e-6 and previous[0].planned_duration == mark.planned_duration \

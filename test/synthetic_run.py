@@ -14,6 +14,10 @@ of the wall time (the delay known `estimate_lag` s earlier). `delay_field=False`
 of an older DriveState without playback_delay. `slow=(p_from, p_to, factor)` plays the plan times
 in [p_from, p_to) since t_start `factor` times slower (a starved bus process: a SYNC late at every
 step, the delay growing all along), as a stall after every 2 ms of plan, on top of `stalls`.
+`late_start=pause`: the bridge starts the first trajectory `pause` s late (it arrived late) and
+meanwhile goes on publishing joint_states at the start pose with a playback_time that runs on with
+the old delay, as if it were playing; then it plays from the start, the delay grown by the pause (its
+plan clock goes back). The ground truth holds only the samples of the playback itself.
 
 Imperfect recordings: `runs` (cycles per run) adds RUN_START/RUN_END events and restarts the cycle
 index per run; `halt=(k, fraction)` stops the robot `fraction` into cycle k (0-based over the whole
@@ -102,12 +106,14 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
               storage="mcap", t_start=1000.0, gap=0.0, path_shape: SyntheticPath | None = None,
               topics=("cycle_events", "joint_trajectory", "joint_states"), stalls=(), estimate_lag=0.03,
               delay_field=True, runs=None, run_gap=0.3, halt=None, halt_unnoticed=False, cut=None,
-              record_from=None, slow=None):
+              record_from=None, slow=None, late_start=None):
     """Write the bag; returns a dict of the ground truth the tests compare with."""
     shape = path_shape or SyntheticPath()
     store = typestore(delay_field)
     if slow:
         stalls = sorted((*stalls, *slow_playback(*slow)))
+    if late_start:
+        stalls = sorted((*stalls, (-0.0005, late_start)))   # off the 1 kHz grid, as the tests' STALLS
     clock = BridgeClock(t_start, stalls)
     if stalls and "drive_states" not in topics and "playback_time" not in topics:
         topics = (*topics, "drive_states")
@@ -216,15 +222,23 @@ def write_run(path, kinematics, *, cycles=3, delay=0.004, bump=0.0, bump_width=0
         X_meas = measured_pose(p_meas if halt is None else np.minimum(p_meas, halt_time + delay), starts, shape,
                                delay, bump, bump_width)
         q_meas = kinematics.inverse(X_meas).q
+        t_pub, p_pub, q_pub = t_meas, p_meas, q_meas
+        if late_start:   # holding at the start pose while the plan clock seems to run
+            waiting = np.arange(starts[0] - 0.05, starts[0] + late_start, 0.001)
+            waiting = waiting[(waiting > starts[0] - 0.0005) & (waiting < starts[0] - 0.0005 + late_start)]
+            order = np.argsort(np.concatenate((t_meas, waiting)), kind="stable")
+            t_pub = np.concatenate((t_meas, waiting))[order]
+            p_pub = np.concatenate((p_meas, waiting))[order]
+            q_pub = np.concatenate((q_meas, np.repeat(q_meas[:1], waiting.size, axis=0)))[order]
         JointState = T["sensor_msgs/msg/JointState"]
         TimeReference = T["sensor_msgs/msg/TimeReference"]
-        for i, t in enumerate(t_meas):
+        for i, t in enumerate(t_pub):
             add("joint_states", t, JointState(header=Header(stamp=_time(store, t), frame_id=""), name=joint_names,
-                                             position=q_meas[i].copy(), velocity=np.zeros(4),
+                                             position=q_pub[i].copy(), velocity=np.zeros(4),
                                              effort=np.zeros(0)))
             # the bridge's plan-clock time of each measurement, stamped as the joint state
             add("playback_time", t, TimeReference(header=Header(stamp=_time(store, t), frame_id=""),
-                                                  time_ref=_time(store, float(p_meas[i])), source="synthetic"))
+                                                  time_ref=_time(store, float(p_pub[i])), source="synthetic"))
         t_drive = np.arange(starts[0] - 0.043, t_meas[-1], 0.020)
         t_drive = t_drive[~clock.stalled(t_drive)]
         if cut:

@@ -388,6 +388,27 @@ def test_a_playback_slower_and_slower_is_measured_on_the_plan_clock(tmp_path, ki
     assert result.cycles[1].wall_cycle_time > 3 * period
 
 
+def test_samples_whose_plan_time_the_bridge_played_again_are_left_out(tmp_path, kinematics):
+    """The bridge got the first trajectory 0.45 s late: meanwhile it published the start pose with a
+    plan clock that ran on, then played from the start (its clock went back). Those samples were not
+    the plan being played (the analysis found 370 mrad tracking errors in a soak's cycle with them):
+    the later playback of the same plan times is what the robot did."""
+    path = tmp_path / "late_start"
+    truth = write_run(path, kinematics, cycles=3, delay=LAG, late_start=0.45,
+                      topics=("cycle_events", "joint_trajectory", "joint_states", "playback_time", "drive_states"))
+    playback_t, playback = _arrays(path, "playback_time")
+    plan_clock = np.array([m.time_ref.sec + m.time_ref.nanosec * 1e-9 for m in playback])
+    assert np.diff(plan_clock).min() < -0.4   # the bridge's plan clock went back
+    result = analyze_bag(path)
+    assert result.incidents == [] and [c.index for c in result.cycles] == [0, 1, 2]
+    for cycle, true in zip(result.cycles, _truth_per_cycle(truth, kinematics), strict=True):
+        assert cycle.max_joint_tracking_error == pytest.approx(true["joint_max"], rel=1e-2)
+        assert cycle.max_tool_tracking_error == pytest.approx(true["tool_max"], rel=1e-2)
+        assert cycle.cycle_time == pytest.approx(true["cycle_time"], abs=1e-6)
+        assert cycle.wall_cycle_time == pytest.approx(true["wall_cycle_time"], abs=1e-6)
+        assert cycle.tracking_delay == pytest.approx(LAG, abs=2e-4)
+
+
 def test_stalled_run_compared_on_one_clock_shows_the_artefact(tmp_path, kinematics):
     """Without the playback delay (drive_states of an older DriveState) the pauses look like
     tracking errors: what the analysis reported before it knew the delay."""
