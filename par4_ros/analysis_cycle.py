@@ -33,6 +33,7 @@ import numpy as np
 STANDARD_GRAVITY = 9.80665
 ALIGN_PLAYBACK, ALIGN_CONSTANT = "playback_delay", "constant"
 RESIDUAL_LEAD = 0.020  # s: how far ahead of the plan measured samples may seem once the delay is out
+DELAY_PLACEMENT = 0.002  # s a growth of the delay may exceed the pause that places it (two SYNCs at 1 kHz)
 
 
 class AnalysisError(ValueError):
@@ -329,6 +330,32 @@ def alignment_of(window: Window) -> tuple[str, DelaySteps | None]:
     return ALIGN_CONSTANT, None
 
 
+def unplaced_delay(window: Window, steps: DelaySteps | None, mark: CycleMark) -> str:
+    """Why the drive_states' playback delay cannot be placed sample by sample in the cycle ('' if it can).
+
+    Without playback_time the delay is known only at each drive state, and a growth between two of
+    them is placed at the pause it caused (delay_steps): the longest gap of joint_states between
+    them. A growth longer than that gap was not one pause (a playback running slow for a stretch, a
+    late start while the bridge published on): where in between it happened is not recorded, and
+    figures from a guess would be wrong by the speed times the error."""
+    if steps is None or steps is window.playback or window.drive_t is None or window.drive_delay is None:
+        return ""
+    p = window.meas_t - steps.at(window.meas_t)
+    inside = window.meas_t[(p >= mark.start) & (p <= mark.end)]
+    if inside.size < 2:
+        return ""
+    t, d = window.drive_t, window.drive_delay
+    for i in (np.flatnonzero(np.diff(d) > 0) + 1).tolist():
+        if t[i] < inside[0] or t[i - 1] > inside[-1]:
+            continue
+        grown, gap = float(d[i] - d[i - 1]), largest_gap(window.meas_t, t[i - 1], t[i])
+        if grown > gap + DELAY_PLACEMENT:
+            return (f"the playback delay grew by {grown * 1e3:.1f} ms between drive_states {t[i] - t[i - 1]:.3f} s "
+                    f"apart, more than the longest pause of joint_states there ({gap * 1e3:.1f} ms), and no "
+                    "playback_time was recorded: the samples cannot be put on the plan's clock")
+    return ""
+
+
 def without_replayed(window: Window, steps: DelaySteps | None) -> Window:
     """The window without the samples whose plan time the bridge played again later.
 
@@ -541,4 +568,4 @@ def measure_cycle(window: Window, settings: AnalysisSettings, torque_limits: np.
 __all__ = ["ALIGN_CONSTANT", "ALIGN_PLAYBACK", "AnalysisError", "AnalysisSettings", "CycleMark", "CycleReport",
            "DelaySteps", "MeasuredCycle", "STANDARD_GRAVITY", "Window", "alignment_of", "coverage_problem",
            "delay_steps", "largest_gap", "measure_cycle", "plan_clock_mark", "snap_to_plan", "tracking_delay",
-           "without_replayed"]
+           "unplaced_delay", "without_replayed"]

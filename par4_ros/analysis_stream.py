@@ -43,7 +43,7 @@ import numpy as np
 
 from .analysis_cycle import (ALIGN_CONSTANT, AnalysisError, AnalysisSettings, CycleMark, DelaySteps,
                              MeasuredCycle, Window, alignment_of, coverage_problem, measure_cycle,
-                             plan_clock_mark, without_replayed)
+                             plan_clock_mark, unplaced_delay, without_replayed)
 from .bag import fastcdr
 
 _PLAYBACK_DELAY_FIELD = re.compile(r"^\s*float64\s+playback_delay\b", re.MULTILINE)
@@ -750,6 +750,9 @@ class CycleStream:
             return self._incident(run, mark.index, "interrupted",
                                   f"the plan was replaced {replaced[0] - plan_mark.start:.3f} s into the cycle "
                                   "(a stop or another goal)", mark.start)
+        unplaced = unplaced_delay(window, steps, plan_mark)
+        if unplaced:
+            return self._incident(run, mark.index, "unaligned", unplaced, mark.start)
         p_meas = window.meas_t - (steps.at(window.meas_t) if steps is not None else 0.0)
         problem = coverage_problem(window, plan_mark, p_meas, self.settings, plan_gaps=steps is not None)
         if problem:

@@ -388,6 +388,20 @@ def test_a_playback_slower_and_slower_is_measured_on_the_plan_clock(tmp_path, ki
     assert result.cycles[1].wall_cycle_time > 3 * period
 
 
+def test_a_delay_grown_without_a_pause_to_place_it_is_an_incident(tmp_path, kinematics):
+    """Without playback_time (an older bridge) the delay is known at the drive states only: 2.4 s of
+    growth over a slow stretch has no one pause of joint_states to place it at. Cycles 1 and 2 (all
+    slow) are reported as such, not measured with a guess (337 mrad tracking errors, no arrival)."""
+    path = tmp_path / "slow_drive_states"
+    write_run(path, kinematics, cycles=3, delay=LAG, slow=(0.3, 1.1, 4.0), estimate_lag=0.3,
+              topics=("cycle_events", "joint_trajectory", "joint_states", "drive_states"))
+    result = analyze_bag(path)
+    unaligned = [i for i in result.incidents if i.kind == "unaligned"]
+    assert [i.index for i in unaligned] == [1, 2]
+    assert all("grew by 2400.0 ms" in i.reason and "no playback_time" in i.reason for i in unaligned)
+    assert 1 not in [c.index for c in result.cycles] and 2 not in [c.index for c in result.cycles]
+
+
 def test_samples_whose_plan_time_the_bridge_played_again_are_left_out(tmp_path, kinematics):
     """The bridge got the first trajectory 0.45 s late: meanwhile it published the start pose with a
     plan clock that ran on, then played from the start (its clock went back). Those samples were not
