@@ -9,9 +9,11 @@ Alignment. With playback_time or playback_delay in drive_states ("playback_delay
 measured sample at wall time t is compared with the plan at p = t - d(t), d the delay in force then:
 exactly per sample from playback_time where recorded; else piecewise constant, held from the
 drive_states stream, each step placed at the stall, the largest gap of joint_states between the drive
-states before and after it. The cycle marks (the trajectory node's estimates of wall times) go to the
-plan's clock the same way and snap to the plan's own cycle boundaries (each trajectory's start plus
-whole planned durations). Without it ("constant" alignment, bags of other software or older ones)
+states before and after it (a growth that no one gap can hold is an incident: unplaced_delay). The
+first cycle mark of a run (the trajectory node's estimate of a wall time) goes to the plan's clock the
+same way and snaps to the plan's own cycle boundaries (each trajectory's start plus whole planned
+durations); each later one starts where its predecessor ended on the plan (plan_clock_mark).
+Samples whose plan time was played again later are left out (without_replayed). Without it ("constant" alignment, bags of other software or older ones)
 measured and planned are compared at the same instant.
 
 Per cycle: cycle time (planned, and measured: commanded start to the measured tool point's return
