@@ -159,7 +159,9 @@ def _live_chunk_indexes() -> int:
     from mcap.records import ChunkIndex
 
     gc.collect()
-    return sum(1 for item in gc.get_objects() if isinstance(item, ChunkIndex))
+    # type(), not isinstance(): isinstance asks an object's __class__, and some objects other tests leave
+    # alive raise on any attribute (canopen's _UninitializedNetwork)
+    return sum(1 for item in gc.get_objects() if type(item) is ChunkIndex)
 
 
 def test_the_writers_chunk_index_memory_is_bounded_by_the_split(tmp_path):

@@ -47,7 +47,8 @@ def _fill(message, seed=1.0):
 
 
 def _element_type(kind):
-    package, _, name = kind[len("sequence<"):-1].partition("/")
+    # "sequence<geometry_msgs/PoseStamped>" or, bounded, "sequence<geometry_msgs/PoseStamped, 10000>"
+    package, _, name = kind[len("sequence<"):-1].split(",")[0].strip().partition("/")
     return getattr(importlib.import_module(f"{package}.msg"), name)
 
 
