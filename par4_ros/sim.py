@@ -32,6 +32,11 @@ from .processes import ManagedProcess, executable_path, ros_args  # noqa: E402
 PAPER_FAST_CYCLE_S = 0.28
 NODES = ("kinematics", "trajectory", "can_bridge", "cycle_recorder", "robot_visualizer")
 RECORDED_ONLY = ("cycle_events", "cycle_metrics", "playback_time")  # topics only the recorder subscribes
+# s after this process sees the recorder's subscriptions before the goal is sent: each participant
+# discovers the others on its own, and the trajectory node's writer had not yet matched the recorder's
+# reader when this process already saw it (a bag without the run's RUN_START, once in a test run).
+# Not a guarantee (discovery has no bound), a margin against a race seen at a load of about 2.
+DISCOVERY_SETTLE = 1.0
 SIM_GRIPPER_JOINT = 3  # --job conveyor: the drive whose digital output switches the gripper
 CONFIG_FILES = ("par4.yaml", "trajectory.yaml", "can.yaml", "recorder.yaml", "conveyor.yaml")
 CONVEYOR_TOPICS = {"part_detections": "par4_msgs/msg/PartDetection", "pick_events": "par4_msgs/msg/PickEvent",
@@ -233,6 +238,7 @@ def operate(args, namespace: str) -> dict:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"cycle_recorder not subscribed to {', '.join(recorded)}")
             time.sleep(0.05)
+        time.sleep(DISCOVERY_SETTLE)
         goal = RunCycles.Goal(cycle=CycleSpec(type=CycleSpec.TYPE_ADEPT, clearance_height=args.clearance),
                               limits=MotionLimits(max_speed=args.speed, max_acceleration=args.acceleration),
                               cycles=args.cycles)
@@ -265,6 +271,7 @@ def operate_conveyor(args, namespace: str) -> dict:
             if time.monotonic() > deadline:
                 raise RuntimeError("cycle_recorder not subscribed or conveyor_sim not publishing")
             time.sleep(0.05)
+        time.sleep(DISCOVERY_SETTLE)
         goal = PickPlace.Goal(max_picks=args.picks,
                               limits=MotionLimits(max_speed=args.speed, max_acceleration=args.acceleration))
         names = {PickEvent.PLACED: "placed", PickEvent.SKIPPED: "skipped", PickEvent.PICKED: "picked",
