@@ -332,17 +332,16 @@ def alignment_of(window: Window) -> tuple[str, DelaySteps | None]:
     return ALIGN_CONSTANT, None
 
 
-def unplaced_delay(window: Window, steps: DelaySteps | None, mark: CycleMark) -> str:
+def unplaced_delay(window: Window, steps: DelaySteps | None, mark: CycleMark, p: np.ndarray) -> str:
     """Why the drive_states' playback delay cannot be placed sample by sample in the cycle ('' if it can).
 
     Without playback_time the delay is known only at each drive state, and a growth between two of
     them is placed at the pause it caused (delay_steps): the longest gap of joint_states between
     them. A growth longer than that gap was not one pause (a playback running slow for a stretch, a
     late start while the bridge published on): where in between it happened is not recorded, and
-    figures from a guess would be wrong by the speed times the error."""
+    figures from a guess would be wrong by the speed times the error. p: the samples' plan times."""
     if steps is None or steps is window.playback or window.drive_t is None or window.drive_delay is None:
         return ""
-    p = window.meas_t - steps.at(window.meas_t)
     inside = window.meas_t[(p >= mark.start) & (p <= mark.end)]
     if inside.size < 2:
         return ""

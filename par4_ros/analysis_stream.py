@@ -750,10 +750,10 @@ class CycleStream:
             return self._incident(run, mark.index, "interrupted",
                                   f"the plan was replaced {replaced[0] - plan_mark.start:.3f} s into the cycle "
                                   "(a stop or another goal)", mark.start)
-        unplaced = unplaced_delay(window, steps, plan_mark)
+        p_meas = window.meas_t - (steps.at(window.meas_t) if steps is not None else 0.0)
+        unplaced = unplaced_delay(window, steps, plan_mark, p_meas)
         if unplaced:
             return self._incident(run, mark.index, "unaligned", unplaced, mark.start)
-        p_meas = window.meas_t - (steps.at(window.meas_t) if steps is not None else 0.0)
         problem = coverage_problem(window, plan_mark, p_meas, self.settings, plan_gaps=steps is not None)
         if problem:
             return self._incident(run, mark.index, problem[0], problem[1], mark.start)

@@ -107,6 +107,8 @@ def echoed(text: str, limit: int = ECHO_LIMIT) -> str:
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
-def unknown_frame(frame: str, base_frame: str) -> str:
-    """The one-line reason for a pose in a frame other than the base frame (or empty)."""
+def frame_problem(frame: str, base_frame: str) -> str:
+    """The one-line reason a pose's frame_id is refused: '' for the base frame or empty."""
+    if frame in ("", base_frame):
+        return ""
     return f"unknown frame_id '{echoed(frame)}' (only '{base_frame}' or empty)"

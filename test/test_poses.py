@@ -63,8 +63,8 @@ def test_wrap_angle_and_yaw_quaternion_round_trip():
 def test_a_clients_long_text_is_cut_where_an_answer_repeats_it():
     """A 10,000-character frame_id came back in a 10 kB message (and log line), 4 names of 10,000
     characters in a 40 kB one: what an answer repeats of the client's text is cut, with its length."""
-    from par4_ros.poses import ECHO_LIMIT, unknown_frame
+    from par4_ros.poses import ECHO_LIMIT, frame_problem
 
-    message = unknown_frame("x" * 10000, "par4_base")
+    message = frame_problem("x" * 10000, "par4_base")
     assert len(message) < ECHO_LIMIT + 100 and "(10000 characters)" in message and "par4_base" in message
-    assert unknown_frame("world", "par4_base") == "unknown frame_id 'world' (only 'par4_base' or empty)"
+    assert frame_problem("world", "par4_base") == "unknown frame_id 'world' (only 'par4_base' or empty)"

@@ -653,7 +653,8 @@ def run() -> list[Figure]:
                                     drive_mode="ip_buffered" if label == "500hz" else "csp")
         reference = stream(period, seconds)
         floor = result["floor"]
-        where = f"all its threads on CPU {bench_cpu()}" if bench_cpu() >= 0 else "on any CPU"
+        cpu = bench_cpu()
+        where = f"all its threads on CPU {cpu}" if cpu >= 0 else "on any CPU"
         note = (f"{seconds:.0f} s of Adept cycles in the bus process (SCHED_FIFO {PROBE_PRIORITY} where permitted, "
                 f"{where}), "
                 f"4 simulated drives, physics on the wall clock, {result['ticks']} ticks; p50 {result['p50_ms']:.3f} ms, "

@@ -202,9 +202,9 @@ class ConveyorConfig:
                 direction = _setting(f"conveyor.{name}.direction", section["direction"], -2 * math.pi, 2 * math.pi)
                 belt = Belt(name, origin, direction, float(section["speed"]), window,
                             _setting(f"conveyor.{name}.width", section.get("width", 0.2), 0.0, 2.0))
+            except ConfigError:
+                raise
             except (KeyError, TypeError, ValueError) as error:
-                if isinstance(error, ConfigError):
-                    raise
                 raise ConfigError(f"conveyor.{name}: needs origin [x, y, z], direction, speed, window "
                                   f"[upstream, downstream] ({error})") from error
             if not (math.isfinite(belt.speed) and 0 <= belt.speed <= 5.0):

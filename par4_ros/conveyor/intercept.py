@@ -93,13 +93,9 @@ class DriftedArch(SampledPath):
         self.segments = [arch]            # the arch's spline knots (MotionChecker checks torques there too)
         self.starts = np.zeros(1)
 
-    def _drift(self, t: np.ndarray) -> np.ndarray:
-        """(4, N, 2): drift position, velocity, acceleration, jerk (horizontal), t unclamped."""
-        return np.stack(self._drift_columns(t), axis=2)
-
     def _drift_columns(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """_drift(t)[:, :, 0] and [:, :, 1], each (4, N) and contiguous (the same values). Per
-        coordinate rather than (4, N, 2): numpy runs an inner loop of 2 elements on a last axis of 2,
+        """The horizontal drift's x and y columns, each (4, N): position, velocity, acceleration, jerk
+        at t (unclamped). Per coordinate rather than (4, N, 2): numpy runs an inner loop of 2 elements on a last axis of 2,
         which cost more than every other step of the drift."""
         W, dv = self.window, self.v_end - self.v_start
         tau = (t - self.t1) / W

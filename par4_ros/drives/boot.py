@@ -276,7 +276,7 @@ class BootMixin:
         interpolation, a FIFO deep enough for the lead, records of the position and (with feed-forward)
         the torque offset of their own period, cleared, then access enabled."""
         configuration = cia402.INTERPOLATION_DATA_CONFIGURATION
-        depth = round(self.config.ip_buffer_lead / self.config.sync_period) + BUFFER_MARGIN
+        depth = self.config.ip_buffer_periods + BUFFER_MARGIN
         maximum = read(configuration, ip_buffer.SUB_MAX_SIZE, "<I")
         if maximum < depth:
             raise BootError(f"interpolation buffer 0x60C4:01 holds {maximum} records, ip_buffer_lead needs {depth}")

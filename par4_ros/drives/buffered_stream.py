@@ -68,7 +68,8 @@ class BufferedStreamMixin:
             first = self._record_time + period  # every record, those of slots past too (see the docstring)
         count = round((evaluation_time + lead * period - first) / period) + 1
         records, trajectory = [], None
-        kept = list(self._targets)  # _setpoints appends one entry per record; one per tick is kept (below)
+        # _setpoints appends one entry per record to _targets; one per tick is kept (below)
+        kept = list(self._targets) if streaming else None
         for i in range(max(0, count)):
             when = first + i * period
             controlwords, targets, torques, trajectory = self._setpoints(when)
@@ -77,7 +78,7 @@ class BufferedStreamMixin:
                                         controlwords | cia402.CW_ENABLE_IP, controlwords)
             records.append((controlwords, targets, torques))
             if streaming:
-                self._records.append((when, targets.copy()))
+                self._records.append((when, targets))  # (_setpoints' own array, never changed in place)
         if streaming and records:
             self._record_time = first + (count - 1) * period
             # Following errors: the target each drive reaches at the SYNC after next is the record of

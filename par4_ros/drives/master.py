@@ -150,6 +150,11 @@ class BridgeConfig:
         "extrapolation_time": (0.0, 0.1), "ip_buffer_lead": (0.0, 0.04),
     }
 
+    @property
+    def ip_buffer_periods(self) -> int:
+        """ip_buffer_lead in SYNC periods (the records sent ahead; the drives' buffer depth follows it)."""
+        return round(self.ip_buffer_lead / self.sync_period)
+
     @classmethod
     def from_parameters(cls, params: Mapping[str, Any]) -> "BridgeConfig":
         known = {f for f in cls.__dataclass_fields__}
@@ -193,7 +198,7 @@ class BridgeConfig:
             raise ConfigError("busy_wait: must be shorter than sync_period")
         if config.drive_mode not in DRIVE_MODES:
             raise ConfigError(f"drive_mode: expected one of {', '.join(DRIVE_MODES)}, got '{config.drive_mode}'")
-        lead = round(config.ip_buffer_lead / config.sync_period)
+        lead = config.ip_buffer_periods
         if config.drive_mode == "ip_buffered" and not 1 <= lead <= ip_buffer.MAX_BUFFER_SIZE - BUFFER_MARGIN:
             raise ConfigError(f"ip_buffer_lead: {config.ip_buffer_lead} s is {lead} sync periods, expected 1.."
                               f"{ip_buffer.MAX_BUFFER_SIZE - BUFFER_MARGIN}")
@@ -301,7 +306,7 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, K
         self._step_periods = 1  # periods the next setpoint's step limit spans (more after bridged periods)
         # ip_buffered: periods the records go ahead (0 with lock-step drives: factory.build), the newest
         # record's time and the records sent (buffered_stream.py)
-        self.buffer_lead_periods = round(config.ip_buffer_lead / config.sync_period) if self.buffered else 0
+        self.buffer_lead_periods = config.ip_buffer_periods if self.buffered else 0
         self._record_time: Optional[float] = None
         self._records: collections.deque = collections.deque(maxlen=ip_buffer.MAX_BUFFER_SIZE + 8)
         self._gap_tick = -1     # the first SYNC after bridged missed periods (streaming._missed)

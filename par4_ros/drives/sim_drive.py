@@ -234,8 +234,10 @@ class SimulatedDrive:
         extra = 0
         mode = self.mode
         if self.state == State.OPERATION_ENABLED and (mode == cia402.MODE_CSP or mode == cia402.MODE_IP):
-            if mode == cia402.MODE_CSP or self.ip_active:
-                extra |= cia402.SW_FOLLOWS_COMMAND  # (bit 12: ip mode active in mode 7)
+            if mode == cia402.MODE_CSP:
+                extra |= cia402.SW_FOLLOWS_COMMAND
+            elif self.ip_active:
+                extra |= cia402.SW_IP_ACTIVE  # the same bit 12, its meaning in mode 7
             if abs(self.segment_end - self.q) < 1e-3 and abs(self.qd) < 1e-2:
                 extra |= cia402.SW_TARGET_REACHED
             window = self._od(cia402.FOLLOWING_ERROR_WINDOW)

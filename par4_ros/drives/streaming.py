@@ -335,7 +335,7 @@ class StreamingMixin:
             else:
                 *record, trajectory = self._setpoints(evaluation_time)
                 records = (record,)
-        failed = None
+        failed = counts = controlwords = None  # (no record at all: a tick of nothing to send)
         for controlwords, targets, torques in records:
             counts, error = self._send_setpoints(controlwords, targets, torques)
             failed = error or failed
@@ -353,8 +353,9 @@ class StreamingMixin:
         if failed is not None:
             self.stats.send_failures += 1
             self.fault(f"RPDO send failed: {failed}")
-        for listener in self.rpdo_listeners:
-            listener(self._tick, counts, controlwords, sent_time)
+        if counts is not None:
+            for listener in self.rpdo_listeners:
+                listener(self._tick, counts, controlwords, sent_time)
         if trajectory is not None and trajectory.received_time is not None and not getattr(trajectory, "_first_sent", False):
             trajectory._first_sent = True
             with self.lock:

@@ -146,13 +146,16 @@ class RobotFeedback:
 
     def joint_state(self, q: np.ndarray, stamp: float, now: float, velocity: np.ndarray | None = None) -> None:
         """One measurement of the four joints (in joint_names order), stamped (0 = unknown: now), with
-        their measured speeds where the message has them (finite, one per joint)."""
+        their measured speeds where the message has one per joint."""
         self.states.add(stamp if stamp > 0 else now, q, now, velocity)
 
     def speed(self) -> float | None:
-        """The largest joint speed of the newest measurement, None where joint_states carry none."""
+        """The largest joint speed of the newest measurement, None where joint_states carry none (or a
+        non-finite one)."""
         velocity = self.states.latest_velocity
-        return None if velocity is None else float(np.max(np.abs(velocity)))
+        if velocity is None or not np.all(np.isfinite(velocity)):
+            return None
+        return float(np.max(np.abs(velocity)))
 
     def drive_state(self, joint_name: str, state: int, state_name: str, position: float,
                     following_error: float, playback_delay: float, stamp: float, now: float,

@@ -465,6 +465,7 @@ class Execution:
         last_wall = self.now()
         history = self.feedback.delay_history
         record.tp = history.plan_times(record.t, record.tp)  # the delays reported late are in by now
+        judged = False  # a sample stamped after the planned end is in
         while True:
             t_meas, q_meas = self.feedback.states.take()
             if len(t_meas):
@@ -473,15 +474,16 @@ class Execution:
                 record.tp = np.concatenate([record.tp, history.plan_times(t_meas, t_meas - timeline.delay)])
             deadline = timeline.end + max(timeline.delay, self.feedback.reported_delay[1]) + goal_time
             if len(record.t):
-                after = record.tp >= timeline.end - 1e-9
+                judged = bool((record.tp >= timeline.end - 1e-9).any())
                 errors = np.max(np.abs(record.q - target), axis=1)
                 error = float(errors[-1])
                 inside = errors <= goal_tolerance
-                speed = self.feedback.speed()
-                if after.any() and inside[-1] and (speed is None or speed <= stopped_velocity):
-                    outside = np.flatnonzero(~inside)
-                    settle = float(record.t[outside[-1] + 1]) if outside.size else float(record.t[0])
-                    return error, settle, True
+                if judged and inside[-1]:
+                    speed = self.feedback.speed()
+                    if speed is None or speed <= stopped_velocity:
+                        outside = np.flatnonzero(~inside)
+                        settle = float(record.t[outside[-1] + 1]) if outside.size else float(record.t[0])
+                        return error, settle, True
                 if record.t[-1] > deadline:  # measured after the deadline, still outside: the verdict
                     return error, None, True
             now = self.now()
@@ -489,7 +491,7 @@ class Execution:
                 waited += min(max(now - last_wall, 0.0), 0.015)
             last_wall = now
             if (waited > stale_margin if on_stamps else now > deadline) or self.closing:
-                return error, None, bool(len(record.t)) and bool((record.tp >= timeline.end - 1e-9).any())
+                return error, None, judged
             self.sleep(0.005)
 
     def finish(self, timeline: Timeline, tolerances: Tolerances, record: Record,

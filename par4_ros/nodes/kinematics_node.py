@@ -32,7 +32,7 @@ from sensor_msgs.msg import JointState
 from par4_msgs.srv import AnalyzePose, SolveFK, SolveFKBatch, SolveIK, SolveIKBatch
 
 from ..codes import Code
-from ..poses import unknown_frame
+from ..poses import frame_problem
 from ..config import ConfigError, load_parameters
 from ..dynamics import DynamicParameters
 from ..kinematics import Par4Kinematics, describe
@@ -163,9 +163,9 @@ class KinematicsNode(Node):
     # ------------------------------------------------------------------------------ pose parsing
     def _pose_to_x(self, pose_stamped: PoseStamped, model: Par4Model):
         """(x, y, z, phi) of a PoseStamped, or (None, code, message)."""
-        frame = pose_stamped.header.frame_id
-        if frame not in ("", model.base_frame):
-            return None, Code.FRAME, unknown_frame(frame, model.base_frame)
+        problem = frame_problem(pose_stamped.header.frame_id, model.base_frame)
+        if problem:
+            return None, Code.FRAME, problem
         return pose_to_x(pose_stamped.pose.position, pose_stamped.pose.orientation, self._rules)
 
     def _joints_from_state(self, state: JointState, model: Par4Model):

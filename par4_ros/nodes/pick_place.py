@@ -29,7 +29,7 @@ from par4_msgs.action import PickPlace
 from par4_msgs.msg import GripperCommand, PartDetection, PickEvent
 
 from ..codes import Code
-from ..poses import unknown_frame
+from ..poses import frame_problem
 from ..config import _SOURCE_CONFIG, ConfigError, config_path, load_parameters
 from ..conveyor import ConveyorConfig, GripperSwitch, Part, PickOutcome, PickPlaceJob, run_pick_place
 from .common import declare_config_parameters, error_code, nested_parameters, pose_to_x, yaw_quaternion
@@ -171,8 +171,9 @@ class PickPlaceServer:
 
     def _on_detection(self, msg: PartDetection) -> None:
         base = self.node._settings.model.base_frame  # noqa: SLF001
-        if msg.header.frame_id not in ("", base):
-            self._warn(f"part_detections: {unknown_frame(msg.header.frame_id, base)}: ignored")
+        problem = frame_problem(msg.header.frame_id, base)
+        if problem:
+            self._warn(f"part_detections: {problem}: ignored")
             return
         if not msg.id:
             self._warn("part_detections: a detection without an id: ignored")

@@ -67,7 +67,7 @@ from ..goal_fields import FieldError, validate_goal
 from ..memory_probe import release_free_memory
 from ..motion_check import JointPlan
 from ..trajectory import CycleGeometry, PlanningError, ToolLimits
-from ..poses import DEFAULT_RULES, PoseRules, unknown_frame
+from ..poses import DEFAULT_RULES, PoseRules, frame_problem
 from .common import (POSE_INPUT_DEFAULTS, declare_config_parameters, error_code, nested_parameters, pose_rules,
                      pose_to_x, run_node, update_pose_rules, yaw_quaternion)
 from .direct_loop import DirectLoop, DirectLoopGroup, direct_loop_available
@@ -464,11 +464,10 @@ class TrajectoryNode(Node):
         q = np.array([positions[k] for k in order], dtype=float)
         if not np.all(np.isfinite(q)):
             return
-        # Speeds only where every joint has a finite one (the velocity array is optional in JointState).
+        # Speeds where the message has one per joint (the velocity array is optional in JointState;
+        # RobotFeedback.speed ignores non-finite ones, read only at a goal's end, not per message).
         velocity = np.array([msg.velocity[k] for k in order], dtype=float) \
             if len(msg.velocity) == len(positions) else None
-        if velocity is not None and not np.all(np.isfinite(velocity)):
-            velocity = None
         self._robot.joint_state(q, stamp_to_seconds(msg.header.stamp), self._now(), velocity)
 
     def _on_drive_state(self, msg: DriveState) -> None:
@@ -590,9 +589,9 @@ class TrajectoryNode(Node):
         elif kind == "pick_place":
             return self._pick_place.goal_problem(goal)
         elif kind == "move_to":
-            frame = goal.target.header.frame_id
-            if frame not in ("", settings.model.base_frame):
-                return "FRAME: " + unknown_frame(frame, settings.model.base_frame)
+            problem = frame_problem(goal.target.header.frame_id, settings.model.base_frame)
+            if problem:
+                return "FRAME: " + problem
             poses = [("target", goal.target.pose)]
         for name, pose in poses:
             X, code, message = pose_to_x(pose.position, pose.orientation, self._rules)
@@ -687,9 +686,9 @@ class TrajectoryNode(Node):
 
     def _move_to(self, goal_handle, settings: Settings, result):
         request = goal_handle.request
-        frame = request.target.header.frame_id
-        if frame not in ("", settings.model.base_frame):
-            raise GoalFailure(Code.FRAME, unknown_frame(frame, settings.model.base_frame))
+        problem = frame_problem(request.target.header.frame_id, settings.model.base_frame)
+        if problem:
+            raise GoalFailure(Code.FRAME, problem)
         target = pose_as_x(request.target.pose.position, request.target.pose.orientation, "target", self._rules)
         limits, scaling = self._limits_from_msg(request.limits, settings)
         lift = finite_nonnegative("lift_height", request.lift_height) or settings.cycle["lift_height"]
