@@ -297,6 +297,7 @@ def test_after_bridged_periods_the_drives_get_a_fresh_target_before_the_sync():
             master._step_periods = 1 + 10  # noqa: SLF001 - as _missed sets it for 10 bridged periods
         master._send_catch_up(when)  # noqa: SLF001
         expected = master.scaling.position_to_counts(trajectory.evaluate(1.0)[0])
+        assert sims.drain()  # (off lock-step the drives' own thread takes the RPDOs)
         pending = [sims.drives[node].pending_target for node in master.config.node_ids]
         assert pending == expected.tolist() or np.allclose(pending, expected, atol=1), (pending, expected)
 

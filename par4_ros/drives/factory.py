@@ -154,12 +154,15 @@ def build(params: Mapping[str, Any], model: Par4Model, par4_params=None, simulat
     simulate = config.simulate if simulate is None else simulate
     sims = None
     if simulate:
-        sims = SimulatedDriveSet.from_parameters(
-            {"node_ids": list(config.node_ids), "channel": config.channel}, scaling, motors,
-            node_ids=sim_node_ids, initial_positions=initial_positions(params.get("sim", {}), model))
         lockstep = params.get("sim", {}).get("lockstep", False)
         if not isinstance(lockstep, bool):
             raise ConfigError(f"sim.lockstep: expected true or false, got {lockstep!r}")
+        # Lock-step drives answer inline (in step with the master); on the wall clock they stand in
+        # for hardware, with a thread of their own that the master's SYNC never waits for.
+        sims = SimulatedDriveSet.from_parameters(
+            {"node_ids": list(config.node_ids), "channel": config.channel}, scaling, motors,
+            node_ids=sim_node_ids, initial_positions=initial_positions(params.get("sim", {}), model),
+            inline=lockstep)
         for drive in sims.drives.values():
             drive.lockstep = lockstep
             # Off lock-step the simulated drives extrapolate as configured (a real drive: its manual).

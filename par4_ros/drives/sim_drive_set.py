@@ -3,6 +3,7 @@ interface, the frames sent to them handled inline (as hardware answers) or by a 
 heartbeat thread for all; and send_garbage, malformed frames for the tests' robustness checks."""
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from typing import Iterable, Sequence
@@ -14,16 +15,31 @@ from .sim_drive import HEARTBEAT_WAKE, INTERNAL_RATE_HZ, NMT_BOOTUP, SYNC_COB_ID
 from .units import JointScaling
 from .virtual_bus import FastVirtualBus, _InlineReceiver
 
-__all__ = ["SimulatedDriveSet", "send_garbage"]
+__all__ = ["ANSWER_DELAY", "SimulatedDriveSet", "send_garbage"]
+
+# s after a SYNC went on the bus that the drives' answers to it do (TPDOs, heartbeats due), when a thread
+# of their own handles the SYNC later: a drive answers within tens of microseconds; on the bus its
+# frames then wait their turn (about 0.13 ms a frame at 1 Mbit/s), which this simulation leaves out
+ANSWER_DELAY = 20e-6
 
 
 class SimulatedDriveSet:
     """All simulated drives of one bus, with one heartbeat thread.
 
-    inline (default): frames sent to the drives are handled in the sender's thread, the way a real
-    drive answers in hardware, independent of Python's thread scheduling; the drives' answers go on the
-    bus as usual. Otherwise a receive thread of their own handles them (more realistic threading,
-    but on a loaded machine the drives then answer late when that thread waits for the GIL)."""
+    inline (default): frames sent to the drives are handled in the sender's thread, at once, so the
+    sender's thread also pays for the drives' work (a SYNC tick with four drives: about half its CPU
+    time). The drives' answers go on the bus as usual. The lock-step drives (sim.lockstep) are inline:
+    their physics advances one period per SYNC, in step with the master.
+
+    Otherwise (off lock-step: drives on the wall clock, standing in for hardware) a thread of their
+    own, sim-drives-rx, handles the frames in the order sent, as a drive's own processor would: the
+    master's SYNC thread no longer waits for the simulated hardware, which then runs when the master
+    leaves the CPU (in the bus process one real-time priority below SYNC, bus_process.realtime_setup).
+    What a drive's hardware stamps, the thread takes from the frame, not from when it got to it: a
+    SYNC's instant (the loop locks to it and samples the arm there) and a heartbeat's (the consumer
+    of 0x1016); the answers to a SYNC (TPDOs, heartbeats due) carry the instant the drive would have
+    put them on the bus, ANSWER_DELAY after the SYNC, so the master pairs them with that SYNC however
+    late the thread ran (DriveMaster._answered_sync)."""
 
     def __init__(self, drives: Sequence[SimulatedDrive], channel: str, interface: str = "virtual",
                  inline: bool = True):
@@ -34,12 +50,14 @@ class SimulatedDriveSet:
             raise ValueError("duplicate node ids among the simulated drives")
         self.bus = FastVirtualBus(channel=channel)
         self.inline = inline
-        if inline:
-            from can.interfaces.virtual import channels_lock
-            receiver = _InlineReceiver(self._handle, self._handle_frame)
-            with channels_lock:
-                self.bus.channel[self.bus.channel.index(self.bus.queue)] = receiver
-                self.bus.queue = receiver
+        # off inline: (id, bytes, wall stamp, monotonic send time) or (can.Message, monotonic send time)
+        self._deferred: queue.SimpleQueue = queue.SimpleQueue()
+        from can.interfaces.virtual import channels_lock
+        receiver = _InlineReceiver(self._handle, self._handle_frame) if inline else \
+            _InlineReceiver(self._defer_message, self._defer_frame)  # enqueued in the sender's thread
+        with channels_lock:
+            self.bus.channel[self.bus.channel.index(self.bus.queue)] = receiver
+            self.bus.queue = receiver
         self.network = canopen.Network(self.bus)
         for drive in drives:
             self.network.add_node(drive.local)
@@ -61,18 +79,27 @@ class SimulatedDriveSet:
     @classmethod
     def from_parameters(cls, params: dict, scaling: JointScaling, motors: Sequence[MotorModel],
                         node_ids: Sequence[int] | None = None, initial_positions: Sequence[float] | None = None,
-                        channel: str | None = None) -> "SimulatedDriveSet":
+                        channel: str | None = None, inline: bool = True) -> "SimulatedDriveSet":
         ids = list(node_ids if node_ids is not None else params["node_ids"])
         initial = list(initial_positions if initial_positions is not None else [0.0] * len(ids))
         drives = [SimulatedDrive(node_id, scaling.joint(k), motors[k], initial[k]) for k, node_id in enumerate(ids)]
-        return cls(drives, channel or params["channel"])
+        return cls(drives, channel or params["channel"], inline=inline)
 
-    def send(self, cob_id: int, data: bytes) -> None:
+    def send(self, cob_id: int, data: bytes, stamp: float | None = None) -> None:
         with self.send_lock:
             try:
-                self.bus.send_frame(cob_id, data)  # (no can.Message of our own: virtual_bus.py)
+                self.bus.send_frame(cob_id, data, stamp)  # (no can.Message of our own: virtual_bus.py)
             except can.CanError:
                 pass  # a drive cannot do anything about its bus; the master sees the silence
+
+    def _answering(self, wall_stamp: float):
+        """send() for the answers to a SYNC handled late by the drives' thread: stamped ANSWER_DELAY
+        after the SYNC went on the bus (never in the future)."""
+        answer_stamp = wall_stamp + ANSWER_DELAY
+
+        def send(cob_id: int, data: bytes) -> None:
+            self.send(cob_id, data, min(answer_stamp, time.time()))
+        return send
 
     def start(self) -> "SimulatedDriveSet":
         """Power on: every drive boots (boot-up message) and the threads start."""
@@ -152,48 +179,85 @@ class SimulatedDriveSet:
         return [t for t, _, _ in trace], [c for _, c, _ in trace], [q for _, _, q in trace]
 
     # -- threads --------------------------------------------------------------------------------
+    def _defer_message(self, message: can.Message) -> None:
+        self._deferred.put((message, time.monotonic()))
+
+    def _defer_frame(self, cob_id: int, data: bytes, timestamp: float) -> None:
+        self._deferred.put((cob_id, data, timestamp, time.monotonic()))
+
     def _receive_loop(self) -> None:
+        """The drives' own thread (off inline): the frames in the order sent, and the heartbeat
+        consumer's timer whenever it has caught up with them. Only then: a heartbeat still queued here
+        was received in time, however late this thread gets to it."""
+        get, pending = self._deferred.get, self._deferred.qsize
+        next_check = 0.0
         while not self._stop.is_set():
             try:
-                message = self.bus.recv(timeout=0.05)
-            except can.CanError:
-                continue
-            if message is not None:
-                self._handle(message)
+                item = get(timeout=HEARTBEAT_WAKE)
+            except queue.Empty:
+                item = None
+            if item is None:
+                pass
+            elif len(item) == 4:
+                self._handle_frame(*item)
+            elif len(item) == 2:
+                self._handle(*item)
+            else:
+                item[0].set()  # drain()
+            now = time.monotonic()
+            if now >= next_check and not pending():
+                next_check = now + HEARTBEAT_WAKE
+                for drive in self.drives.values():
+                    with drive.lock:
+                        drive.supervise(now, self.send)
 
-    def _handle(self, message: can.Message) -> None:
+    def drain(self, timeout: float = 2.0) -> bool:
+        """Wait until the drives have handled every frame sent to them so far (at once when inline);
+        False if that took longer than `timeout` s. For tests that look at a drive after sending."""
+        if self.inline:
+            return True
+        done = threading.Event()
+        self._deferred.put((done,))
+        return done.wait(timeout)
+
+    def _handle(self, message: can.Message, sent: float | None = None) -> None:
         if self._stop.is_set():
             return
         try:
-            self._dispatch(message)
+            self._dispatch(message, sent)
         except Exception:  # a malformed frame must never stop the drives
             self.bad_frames += 1
 
-    def _handle_frame(self, cob_id: int, data: bytes, timestamp: float) -> None:
+    def _handle_frame(self, cob_id: int, data: bytes, timestamp: float, sent: float | None = None) -> None:
         """A standard data frame sent inline without a can.Message (FastVirtualBus.send_frame)."""
         if self._stop.is_set():
             return
         try:
-            self._dispatch_frame(cob_id, data, timestamp)
+            self._dispatch_frame(cob_id, data, timestamp, sent)
         except Exception:  # a malformed frame must never stop the drives
             self.bad_frames += 1
 
-    def _dispatch(self, message: can.Message) -> None:
+    def _dispatch(self, message: can.Message, sent: float | None = None) -> None:
         if message.is_extended_id or message.is_remote_frame or message.is_error_frame:
             self.ignored_frames += 1
             return
-        self._dispatch_frame(message.arbitration_id, bytes(message.data), message.timestamp)
+        self._dispatch_frame(message.arbitration_id, bytes(message.data), message.timestamp, sent)
 
-    def _dispatch_frame(self, cob_id: int, data: bytes, timestamp: float) -> None:
+    def _dispatch_frame(self, cob_id: int, data: bytes, timestamp: float, sent: float | None = None) -> None:
+        """One frame for the drives; sent: when it went on the bus (monotonic) if handled later than
+        that (the drives' own thread), None if now (inline)."""
         if cob_id == SYNC_COB_ID:
-            now = time.monotonic()
+            if sent is None:
+                now, send = time.monotonic(), self.send
+            else:
+                now, send = sent, self._answering(timestamp)
             for drive in self.drives.values():
                 with drive.lock:
-                    drive.on_sync(now, self.send)
+                    drive.on_sync(now, send)
                     # Heartbeats due go out with the SYNC answers too: a drive's heartbeat is its own
                     # hardware timer, never late behind the Python threads of a loaded machine (the
                     # heartbeat thread serves the times without SYNC).
-                    self._heartbeat(drive, now)
+                    self._heartbeat(drive, now, send)
             trace = self._arm_trace
             if trace is not None:
                 drives = self.drives.values()
@@ -224,7 +288,8 @@ class SimulatedDriveSet:
                         self.bad_frames += 1
                 return
         if cob_id - node_id == 0x700 and node_id not in self.drives and len(data) == 1:
-            now = time.monotonic()  # another node's heartbeat (the master's): the drives consume it (0x1016)
+            # another node's heartbeat (the master's): the drives consume it (0x1016), as received
+            now = time.monotonic() if sent is None else sent
             for drive in self.drives.values():
                 with drive.lock:
                     drive.on_heartbeat(node_id, now, self.send)
@@ -241,20 +306,22 @@ class SimulatedDriveSet:
             due = now + HEARTBEAT_WAKE
             for drive in self.drives.values():
                 with drive.lock:
-                    drive.supervise(now, self.send)  # the heartbeat consumer's timer, without SYNC too
+                    if self.inline:
+                        # the heartbeat consumer's timer without SYNC (off inline: the drives' thread, _receive_loop)
+                        drive.supervise(now, self.send)
                     self._heartbeat(drive, now)
                     if drive.heartbeat_time > 0 and drive.heartbeat_enabled:
                         due = min(due, drive.next_heartbeat)
             wait = min(max(due - time.monotonic(), 0.0005), HEARTBEAT_WAKE)
 
-    def _heartbeat(self, drive: SimulatedDrive, now: float) -> None:
-        """The drive's heartbeat if one is due (caller holds drive.lock)."""
+    def _heartbeat(self, drive: SimulatedDrive, now: float, send=None) -> None:
+        """The drive's heartbeat if one is due (caller holds drive.lock); send: self.send unless given."""
         period = drive.heartbeat_time
         if period <= 0 or not drive.heartbeat_enabled or drive.nmt_state == NMT_BOOTUP:
             return
         if now >= drive.next_heartbeat:
             drive.next_heartbeat = max(drive.next_heartbeat + period, now)
-            self.send(0x700 + drive.node_id, bytes([drive.nmt_state]))
+            (send or self.send)(0x700 + drive.node_id, bytes([drive.nmt_state]))
 
 
 def _series(capacity: int):

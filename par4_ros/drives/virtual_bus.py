@@ -63,15 +63,18 @@ class FastVirtualBus(VirtualBus):
         except queue.Empty:
             return None
 
-    def send_frame(self, cob_id: int, data: bytes) -> float:
+    def send_frame(self, cob_id: int, data: bytes, stamp: float | None = None) -> float:
         """send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)) of a standard data
         frame, for senders in this process that have only the id and the bytes (the master, the
         simulated drives: a dozen frames a SYNC tick): receivers handled inline that take frames get
         (id, bytes, timestamp) without a Message; queues get one Message, shared, as send gives it.
-        Returns sent_at. A real bus has no such method: its senders build can.Message frames."""
+        stamp: the frame's receive timestamp (wall clock) if not now: when simulated hardware that
+        answers late in this process's threads would have put it on the bus. Returns sent_at. A real
+        bus has no such method: its senders build can.Message frames."""
         self._check_if_open()
         self.sent_at = sent_at = time.monotonic()
-        stamp = time.time()
+        if stamp is None:
+            stamp = time.time()
         if type(data) is not bytes:
             data = bytes(data)
         message = None
@@ -119,9 +122,9 @@ class FaultableVirtualBus(FastVirtualBus):
         self._fail_if_asked()
         super().send(msg, timeout)
 
-    def send_frame(self, cob_id: int, data: bytes) -> float:
+    def send_frame(self, cob_id: int, data: bytes, stamp: float | None = None) -> float:
         self._fail_if_asked()
-        return super().send_frame(cob_id, data)
+        return super().send_frame(cob_id, data, stamp)
 
     def _fail_if_asked(self) -> None:
         if self.failures_left > 0:

@@ -1,0 +1,147 @@
+"""The simulated drives off lock-step (physics on the wall clock) run in a thread of their own, as a
+drive's processor runs beside the master: what a drive's hardware stamps must not depend on when that
+thread gets to a frame. Each test holds the drives' thread (their locks) while the bus goes on, as a
+busy interpreter does, then lets it catch up:
+
+- a SYNC is taken at the instant it went on the bus (the drive's loop locks to it and samples there);
+- its answers (TPDOs) carry the instant the drive would have sent them, just after that SYNC, so the
+  master pairs them with that SYNC and not with a later one sent meanwhile (DriveMaster._answered_sync);
+- master heartbeats that waited in the drives' queue were received in time: no heartbeat event
+  (EMCY 0x8130) for a consumer time that ran out only in the thread's backlog;
+- a master that really falls silent is still a heartbeat event (the check is not simply off).
+
+Lock-step drives stay inline (test_drives_tick: their frames byte for byte as before)."""
+import contextlib
+import time
+
+import pytest
+from drives_fixtures import MODEL, bridge_parameters
+
+from par4_ros.drives import emcy, factory
+from par4_ros.drives.boot import PDO_INVALID, TPDO_MAPPINGS, TPDO_NO_RTR
+from par4_ros.drives.sim_drive_set import ANSWER_DELAY
+from par4_ros.drives.virtual_bus import FastVirtualBus
+from test_drives_ip_buffer import sdo_write
+
+MASTER = 127
+SYNC = 0x080
+HELD = 0.03  # s the drives' thread is held: 30 periods at 1 kHz, far beyond a SYNC period
+
+
+@contextlib.contextmanager
+def wall_clock_drives():
+    """The four simulated drives as the factory builds them off lock-step, started and NMT-started,
+    with a bus handle of our own standing in for the master."""
+    params = bridge_parameters(sim_lockstep=False)
+    _, sims, _ = factory.build(params, MODEL)
+    assert not sims.inline
+    probe = FastVirtualBus(channel=params["channel"])
+    sims.start()
+    try:
+        for node_id, drive in sims.drives.items():
+            with drive.lock:
+                map_tpdos(drive, node_id)
+        probe.send_frame(0x000, bytes([0x01, 0]))  # NMT start all: TPDOs at each SYNC
+        assert sims.drain()
+        while probe.recv(timeout=0.0) is not None:
+            pass  # boot-ups, heartbeats
+        yield sims, probe
+    finally:
+        sims.stop()
+        probe.shutdown()
+
+
+def map_tpdos(drive, node_id):
+    """TPDO1 and TPDO2 as our master's boot maps them (CiA 301: invalid, mapping, valid), synchronous."""
+    for n, entries in enumerate(TPDO_MAPPINGS):
+        cob_id = 0x180 + 0x100 * n + node_id
+        sdo_write(drive, 0x1800 + n, 1, PDO_INVALID | TPDO_NO_RTR | cob_id)
+        sdo_write(drive, 0x1A00 + n, 0, 0)
+        for sub, (index, bits) in enumerate(entries, start=1):
+            sdo_write(drive, 0x1A00 + n, sub, (index << 16) | bits)
+        sdo_write(drive, 0x1A00 + n, 0, len(entries))
+        sdo_write(drive, 0x1800 + n, 1, TPDO_NO_RTR | cob_id)
+
+
+@contextlib.contextmanager
+def drives_held(sims):
+    """Every drive's lock held: the drives' thread waits at its next frame (as behind a busy GIL)."""
+    with contextlib.ExitStack() as stack:
+        for drive in sims.drives.values():
+            stack.enter_context(drive.lock)
+        yield
+
+
+def received(probe):
+    frames = []
+    while (message := probe.recv(timeout=0.0)) is not None:
+        frames.append(message)
+    return frames
+
+
+def test_a_sync_handled_late_is_taken_at_the_instant_it_was_sent_and_answered_just_after_it():
+    with wall_clock_drives() as (sims, probe):
+        with drives_held(sims):
+            first_sent, first_stamp = probe.send_frame(SYNC, b""), time.time()
+            time.sleep(HELD)
+            second_sent, second_stamp = probe.send_frame(SYNC, b""), time.time()
+            time.sleep(HELD)
+        assert sims.drain()
+        for drive in sims.drives.values():
+            assert drive.sync_count == 2
+            assert drive.last_sync_time == pytest.approx(second_sent, abs=1e-4)  # not when the thread got to it
+            assert drive.physics_time <= second_sent + 1e-3  # the loop ran up to that SYNC, not to now
+        frames = received(probe)
+        for node_id in sims.drives:
+            for function in (0x180, 0x280):
+                stamps = [m.timestamp for m in frames if m.arbitration_id == function + node_id]
+                assert len(stamps) == 2, (hex(function + node_id), stamps)
+                # each answer just after its own SYNC (without the stamps: both after the second one)
+                assert first_stamp - 1e-4 <= stamps[0] <= first_stamp + ANSWER_DELAY + 1e-4
+                assert second_stamp - 1e-4 <= stamps[1] <= second_stamp + ANSWER_DELAY + 1e-4
+                assert stamps[0] < second_stamp - HELD / 2
+
+
+def supervise_master(sims, consumer=0.1):
+    """What our master's boot writes: 0x1016:01 = master node id << 16 | consumer ms, 0x6007 = 3."""
+    for drive in sims.drives.values():
+        with drive.lock:
+            sdo_write(drive, 0x1016, 1, (MASTER << 16) | round(consumer * 1000))
+            sdo_write(drive, 0x6007, 0, 3)
+
+
+def heard_master(sims, probe, consumer=0.1):
+    """The drives supervise our master (its consumer time `consumer` s) and have heard it for 60 ms."""
+    supervise_master(sims, consumer)
+    for _ in range(3):
+        probe.send_frame(0x700 + MASTER, bytes([0x05]))
+        time.sleep(0.02)
+
+
+def heartbeat_events(sims, frames):
+    codes = [emcy.decode(m.arbitration_id - 0x80, bytes(m.data)).code for m in frames
+             if 0x81 <= m.arbitration_id <= 0xFF and len(m.data) == 8]
+    return sum(drive.master_watch.events for drive in sims.drives.values()), codes
+
+
+def test_master_heartbeats_queued_behind_a_busy_drive_thread_were_received_in_time():
+    with wall_clock_drives() as (sims, probe):
+        heard_master(sims, probe)
+        with drives_held(sims):  # 0.3 s, three consumer times, with a heartbeat every 20 ms
+            for _ in range(15):
+                probe.send_frame(0x700 + MASTER, bytes([0x05]))
+                time.sleep(0.02)
+        assert sims.drain()
+        time.sleep(0.05)  # the drives' timer runs again (every 10 ms) once caught up
+        events, codes = heartbeat_events(sims, received(probe))
+        assert events == 0 and 0x8130 not in codes, codes
+
+
+def test_a_master_that_falls_silent_is_still_a_heartbeat_event():
+    with wall_clock_drives() as (sims, probe):
+        heard_master(sims, probe)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and heartbeat_events(sims, [])[0] < len(sims.drives):
+            time.sleep(0.01)
+        events, codes = heartbeat_events(sims, received(probe))
+        assert events == len(sims.drives) and codes.count(0x8130) == len(sims.drives), codes
