@@ -44,6 +44,8 @@ def _seconds() -> float:
 
 PROBE_WINDOW, PROBE_SLEEP = 0.020, 0.002  # s: spin, then sleep (91 % duty, under the RT throttle)
 PROBE_PRIORITY = 80  # as the SYNC thread runs in stream()
+# Where the floor twin's deadlines fall, in periods after the stream's SYNCs (FloorTwin).
+TWIN_PHASE = 0.0
 
 # argv: seconds, priority, window, sleep. Prints: longest gap (s), gaps > 1 ms, s spun, 1 if FIFO.
 _PROBE_C = r"""
@@ -185,8 +187,12 @@ class FloorTwin:
     together: the same stalls, to the millisecond). There it runs one priority above the SYNC thread, so
     it never waits behind the bus process's own work (at the same priority it queues behind any SYNC
     tick still running at its deadline; under load 15 it then missed 580 periods to the stream's 162);
-    and on a grid (the monotonic time of one of the stream's SYNCs plus half a period), so that it never
-    takes the CPU at the SYNC thread's deadlines."""
+    and on the stream's own grid (TWIN_PHASE 0: the send stamp of one of the stream's SYNCs, so its
+    deadlines fall tens of microseconds after the SYNC thread's). The host's stalls here (1-3 ms, some
+    longer) cost a period or not depending on where the deadlines fall: half a period out of phase (as
+    it ran until 2026-12-24 23:40) the twin and the stream sampled different instants, and the same
+    stall counted for one and not for the other (misses a minute on either side by chance). At the
+    shared deadline the twin goes first, for microseconds, and never waits behind a SYNC tick."""
 
     def __init__(self, period: float, seconds: float, priority: int, cpu: int = -1, grid: float = 0.0):
         self._directory = tempfile.TemporaryDirectory(prefix="par4_twin_")
@@ -470,7 +476,7 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         if twin:
             _, sync_sent, _ = bus.sync_plan_time(time.monotonic())  # (a SYNC's stamp: its deadline plus tens of microseconds)
             floor = FloorTwin(period, seconds, PROBE_PRIORITY + 1, cpu=params["realtime_cpu"],
-                              grid=sync_sent + period / 2)
+                              grid=sync_sent + TWIN_PHASE * period)
         time.sleep(seconds / 2)
         before = bus.stats
         stopped, resumed = stop_this_process(stall)
@@ -698,7 +704,7 @@ def run() -> list[Figure]:
                                   f"C twin of the SYNC schedule (clock_nanosleep to each deadline, "
                                   f"{'SCHED_FIFO ' + str(PROBE_PRIORITY + 1) if floor['fifo'] else 'normal scheduling'} "
                                   f"{pinned}: one above the SYNC thread, so it never waits behind the bus process's own "
-                                  f"work, its deadlines half a period after the SYNC thread's) beside the bus-process "
+                                  f"work, its deadlines those of the SYNC thread, tens of us after) beside the bus-process "
                                   f"stream: what this machine allows on that CPU "
                                   f"(the host stalls each virtual CPU on its own); longest lateness {floor['max_ms']:.1f} ms"))
             figures.append(Figure(f"can_{label}_floor_missed", float(floor["missed"]), "periods",
