@@ -17,7 +17,9 @@ replayed or sim-time bag whose receive times run on another clock is cut the sam
 the stream has gone on for STALE_AFTER s of receive time without them (a bridge that stopped
 publishing), then every buffer drops what no open cycle needs any more: the work per cycle and the memory are those of one window,
 whatever the length of the bag. Each trajectory's kinematics and torques are computed once, when
-it arrives.
+it arrives. The buffers, the decoders that fill them and the windows cut from them are
+par4_ros.analysis_samples (StreamSamples, on par4_ros.analysis_buffers); this module cuts the
+stream into runs and cycles and decides when each is measured.
 
 What a real recording holds besides clean cycles is reported as an Incident (kind, reason, time)
 and kept out of the statistics:
@@ -32,30 +34,25 @@ and kept out of the statistics:
 """
 from __future__ import annotations
 
-import bisect
 import math
-import re
 import weakref
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
-from .analysis_cycle import (ALIGN_CONSTANT, AnalysisError, AnalysisSettings, CycleMark, DelaySteps,
-                             MeasuredCycle, Window, alignment_of, coverage_problem, measure_cycle,
-                             plan_clock_mark, unplaced_delay, without_replayed)
-from .bag import fastcdr
-
-_PLAYBACK_DELAY_FIELD = re.compile(r"^\s*float64\s+playback_delay\b", re.MULTILINE)
+from .analysis_cycle import (ALIGN_CONSTANT, AnalysisError, AnalysisSettings, CycleMark, MeasuredCycle,
+                             alignment_of, coverage_problem, measure_cycle, plan_clock_mark, unplaced_delay,
+                             without_replayed)
+from .analysis_samples import OPERATION_ENABLED, PIECE_CACHE, StreamSamples
+# OPERATION_ENABLED and PIECE_CACHE were defined here: they stay importable from this module.
 
 RUN_START, CYCLE_START, CYCLE_END, RUN_END = 0, 1, 2, 3
-OPERATION_ENABLED = 4
 SUCCESS = 1
 PRE_MARGIN = 0.3     # s of samples kept before a cycle's start, beyond the largest tracking delay
 POST_MARGIN = 0.3    # s after its horizon
 LATENCY = 0.3        # s the stream must have passed a window's end (receive time) before it is measured
 LAST_HORIZON = 0.5   # s after the end of a run's last cycle searched for its arrival, at least
-PIECE_CACHE = 8      # distinct trajectories whose kinematics and torques are kept (a run repeats its blocks)
 BATCH = 1.5          # s of measurements gathered beyond a cycle's window before it is measured
 STALE_AFTER = 5.0    # s of receive time after a cycle's end at which it is measured with what there is
 SLICE = 2.0          # s of receive time decoded at once (a bag's chunk may hold far more)
@@ -95,99 +92,6 @@ def _code_name(value: int) -> str:
         return f"code {value}"
 
 
-class _Rows:
-    """Rows ordered by a time key; windows by bisection, old rows dropped from the front."""
-
-    def __init__(self) -> None:
-        self.keys: list[float] = []
-        self.rows: list = []
-        self.first = 0
-
-    def add(self, key: float, row) -> None:
-        if not self.keys or key >= self.keys[-1]:
-            self.keys.append(key)
-            self.rows.append(row)
-        else:   # out of order (rare): keep the order, equal keys in arrival order
-            index = bisect.bisect_right(self.keys, key, self.first)
-            self.keys.insert(index, key)
-            self.rows.insert(index, row)
-
-    def window(self, lo: float, hi: float) -> list:
-        return self.window_keys(lo, hi)[1]
-
-    def window_keys(self, lo: float, hi: float) -> tuple[list[float], list]:
-        i = bisect.bisect_left(self.keys, lo, self.first)
-        j = bisect.bisect_right(self.keys, hi, self.first)
-        return self.keys[i:j], self.rows[i:j]
-
-    def trim(self, before: float) -> None:
-        self.first = max(self.first, bisect.bisect_left(self.keys, before, self.first))
-        if self.first > 4096 and self.first * 2 > len(self.keys):
-            del self.keys[:self.first]
-            del self.rows[:self.first]
-            self.first = 0
-
-    def __len__(self) -> int:
-        return len(self.keys) - self.first
-
-
-class _Columns:
-    """Samples ordered by a time key, as numpy columns: batches appended (merged when they reach
-    back in time; equal keys stay in arrival order), windows by bisection, old samples dropped."""
-
-    def __init__(self, **widths: int) -> None:
-        self.keys = np.zeros(0)
-        self.columns = {name: np.zeros((0, width)) if width else np.zeros(0) for name, width in widths.items()}
-
-    def extend(self, keys: np.ndarray, **columns: np.ndarray) -> None:
-        if not keys.size:
-            return
-        merged = np.concatenate((self.keys, keys))
-        order = None
-        if np.any(np.diff(merged[max(self.keys.size - 1, 0):]) < 0):
-            order = np.argsort(merged, kind="stable")
-            merged = merged[order]
-        self.keys = merged
-        for name, values in columns.items():
-            joined = np.concatenate((self.columns[name], values))
-            self.columns[name] = joined if order is None else joined[order]
-
-    def span(self, lo: float, hi: float) -> slice:
-        return slice(int(np.searchsorted(self.keys, lo, side="left")),
-                     int(np.searchsorted(self.keys, hi, side="right")))
-
-    def trim(self, before: float) -> None:
-        first = int(np.searchsorted(self.keys, before, side="left"))
-        if first:
-            self.keys = self.keys[first:]
-            for name, values in self.columns.items():
-                self.columns[name] = values[first:]
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        return self.columns[name]
-
-    def __len__(self) -> int:
-        return int(self.keys.size)
-
-
-@dataclass
-class _Piece:
-    start: float
-    t: np.ndarray
-    q: np.ndarray
-    X: np.ndarray
-    Xd: np.ndarray
-    Xdd: np.ndarray
-    torques: np.ndarray
-
-    def __post_init__(self) -> None:
-        self.ordered = bool(self.t.size) and bool(np.all(np.diff(self.t) >= 0))
-
-    @property
-    def end(self) -> float:
-        return float(self.t[-1])
-
-
 @dataclass
 class _Pending:
     run: int
@@ -220,16 +124,7 @@ class CycleStream:
         self.t0: float | None = None
         self.now = -math.inf                 # receive time of the stream (s)
         self.measured_until = -math.inf      # latest stamp of joint_states, playback_time, drive_states
-        self._pieces: list[_Piece] = []
-        self._poses = _Rows()
-        n = len(self.joint_names)
-        self._measured = _Columns(q=n, effort=n, X=4, has_X=0)
-        self._playback = _Columns(delay=0)
-        self._drives = _Columns(state=0, following=0, delay=0, layout=0)
-        self._drive_layouts: list[dict] = []           # joint_name, state_name, EMCY of drive_states
-        self._drive_layout_ids: dict[tuple, int] = {}
-        self._drive_has_delay = True
-        self._drive_fast_path: dict[str, bool] = {}   # message definition -> fastcdr.drive_state fits it
+        self.samples = StreamSamples(self.joint_names, kinematics, dynamics)
         self._pending: list[_Pending] = []
         self._open: tuple[int, int, float, float] | None = None   # run, index, start, planned
         self._superseded: tuple[int, int, float, float] | None = None   # open when the next one started
@@ -238,9 +133,6 @@ class CycleStream:
         # a report the caller let go needs no figure).
         self._metrics: dict[tuple[int, int], dict] = {}
         self._awaiting: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
-        self._orders: dict[tuple, list[int]] = {}
-        self._piece_cache: dict[tuple, tuple] = {}
-        self._max_delay_seen = 0.0
         self._events_seen = 0
         self._cycles_in_run: dict[int, int] = {}
         self._last_start_in_run: dict[int, float] = {}
@@ -272,7 +164,7 @@ class CycleStream:
         if not members.size:
             return None
         try:
-            decoded = self._joint_states(batch, members)
+            decoded = self.samples.joint_states(batch, members)
         except AnalysisError:
             return None
         if decoded is not None:
@@ -306,8 +198,9 @@ class CycleStream:
         rel_of_channel = [self.topic_of.get(topic) for topic, _, _ in batch.channels]
         rel = np.asarray(rel_of_channel, dtype=object)[batch.channel] if rel_of_channel else np.zeros(0, dtype=object)
         samples = []
-        for name, handler in (("joint_states", self._joint_states), ("playback_time", self._playback_times),
-                              ("drive_states", self._drive_states)):
+        for name, handler in (("joint_states", self.samples.joint_states),
+                              ("playback_time", self.samples.playback_times),
+                              ("drive_states", self.samples.drive_states)):
             if name == "joint_states" and joints is not None:
                 if joints:
                     samples.append(joints)
@@ -318,7 +211,7 @@ class CycleStream:
                 if decoded is not None:
                     samples.append(decoded)
         out.extend(self._take_samples(samples))
-        handlers = {"joint_trajectory": self._trajectory, "reference_pose": self._pose}
+        handlers = {"joint_trajectory": self.samples.trajectory, "reference_pose": self.samples.pose}
         others = np.flatnonzero((rel != "joint_states") & (rel != "playback_time") & (rel != "drive_states")
                                 & (rel != None))  # noqa: E711 (element-wise)
         for i in others.tolist():
@@ -380,199 +273,6 @@ class CycleStream:
             self._open = None
         return out
 
-    def _stamp(self, sec_nanosec_or_float, item) -> float:
-        value = sec_nanosec_or_float
-        return value if value != 0.0 else item.log_time_ns * 1e-9
-
-    def _order(self, names, topic: str) -> list[int]:
-        key = tuple(names)
-        order = self._orders.get(key)
-        if order is None:
-            if not key:
-                order = list(range(len(self.joint_names)))
-            else:
-                try:
-                    order = [key.index(name) for name in self.joint_names]
-                except ValueError as error:
-                    raise AnalysisError(f"{topic}: joint names {list(key)} do not include all of "
-                                        f"{self.joint_names}") from error
-            self._orders[key] = order
-        return order
-
-    @staticmethod
-    def _stamps(stamps: np.ndarray, batch, members: np.ndarray) -> np.ndarray:
-        """Header stamps, the receive time where a stamp is zero (a publisher that left it unset)."""
-        return np.where(stamps != 0.0, stamps, batch.log_time_ns[members] * 1e-9)
-
-    def _joint_states(self, batch, members: np.ndarray) -> None:
-        groups, failed = fastcdr.joint_states(batch.data, batch.offset[members], batch.size[members])
-        n = len(self.joint_names)
-        parts = []
-        for index, names, stamps, position, effort in groups:
-            order = self._order(names, batch.channels[int(batch.channel[members[index[0]]])][0])
-            if position.shape[1] <= max(order):
-                continue   # malformed samples: skipped rather than guessed
-            e = effort[:, order] if effort.shape[1] > max(order) else np.full((index.size, n), np.nan)
-            parts.append((members[index], stamps, position[:, order], e))
-        for i in failed:   # the generic decoder, message by message
-            item = batch.message(int(members[i]))
-            msg = item.message
-            stamp = int(msg.header.stamp.sec) + int(msg.header.stamp.nanosec) * 1e-9
-            order = self._order(list(msg.name), item.topic)
-            position, effort = tuple(msg.position), tuple(msg.effort)
-            if len(position) <= max(order):
-                continue
-            e = [effort[k] for k in order] if len(effort) > max(order) else [math.nan] * n
-            parts.append((members[i:i + 1], np.array([stamp]), np.array([[position[k] for k in order]]),
-                          np.array([e], dtype=float)))
-        if not parts:
-            return None
-        which = np.concatenate([p[0] for p in parts])
-        order = np.argsort(which, kind="stable")      # back to log-time order
-        stamps = self._stamps(np.concatenate([p[1] for p in parts])[order], batch, which[order])
-        count = stamps.size
-        return which[order], stamps, self._measured, {
-            "q": np.concatenate([p[2] for p in parts])[order], "effort": np.concatenate([p[3] for p in parts])[order],
-            "X": np.full((count, 4), np.nan), "has_X": np.zeros(count, dtype=bool)}
-
-    def _playback_times(self, batch, members: np.ndarray) -> None:
-        index, stamps, references, failed = fastcdr.time_references(batch.data, batch.offset[members],
-                                                                      batch.size[members])
-        which, values = [index], [(stamps, references)]
-        for i in failed:
-            msg = batch.message(int(members[i])).message
-            which.append(np.array([i]))
-            values.append((np.array([int(msg.header.stamp.sec) + int(msg.header.stamp.nanosec) * 1e-9]),
-                           np.array([int(msg.time_ref.sec) + int(msg.time_ref.nanosec) * 1e-9])))
-        which = np.concatenate(which)
-        if not which.size:
-            return None
-        order = np.argsort(which, kind="stable")
-        stamps = self._stamps(np.concatenate([v[0] for v in values])[order], batch, members[which[order]])
-        delay = stamps - np.concatenate([v[1] for v in values])[order]
-        if not np.isfinite(delay).all():
-            raise AnalysisError(f"{batch.channels[int(batch.channel[members[0]])][0]}: non-finite times")
-        self._max_delay_seen = max(self._max_delay_seen, float(np.abs(delay).max()))
-        return members[which[order]], stamps, self._playback, {"delay": delay}
-
-    def _drive_layout(self, fields: dict) -> int:
-        key = (fields["joint_name"], fields["state"], fields["state_name"], fields["last_emcy_code"],
-               fields["last_emcy_text"])
-        layout = self._drive_layout_ids.get(key)
-        if layout is None:
-            layout = self._drive_layout_ids[key] = len(self._drive_layouts)
-            self._drive_layouts.append(dict(zip(("joint_name", "state", "state_name", "last_emcy_code",
-                                                 "last_emcy_text"), key)))
-        return layout
-
-    def _drive_states(self, batch, members: np.ndarray) -> None:
-        first = int(batch.channel[members[0]])
-        definitions = {batch.channels[int(c)][2] for c in np.unique(batch.channel[members]).tolist()}
-        fast = all(self._fast_drive_path(definition) for definition in definitions)
-        if fast:
-            groups, failed = fastcdr.drive_states(batch.data, batch.offset[members], batch.size[members])
-        else:
-            groups, failed = [], list(range(members.size))
-        parts = []
-        for index, fields, stamps, following, delay in groups:
-            parts.append((index, stamps, np.full(index.size, fields["state"], dtype=float), following, delay,
-                          np.full(index.size, self._drive_layout(fields), dtype=float)))
-        for i in failed:
-            msg = batch.message(int(members[i])).message
-            has_delay = hasattr(msg, "playback_delay")
-            self._drive_has_delay = self._drive_has_delay and has_delay
-            fields = {"joint_name": str(msg.joint_name), "state": int(msg.state), "state_name": str(msg.state_name),
-                      "last_emcy_code": int(msg.last_emcy_code), "last_emcy_text": str(msg.last_emcy_text)}
-            parts.append((np.array([i]), np.array([int(msg.header.stamp.sec) + int(msg.header.stamp.nanosec) * 1e-9]),
-                          np.array([float(msg.state)]), np.array([float(msg.following_error)]),
-                          np.array([float(msg.playback_delay) if has_delay else math.nan]),
-                          np.array([float(self._drive_layout(fields))])))
-        which = np.concatenate([p[0] for p in parts])
-        order = np.argsort(which, kind="stable")
-        column = lambda k: np.concatenate([p[k] for p in parts])[order]  # noqa: E731
-        delay = column(4)
-        if self._drive_has_delay and not np.isfinite(delay).all():
-            raise AnalysisError(f"{batch.channels[first][0]}: playback_delay holds non-finite values")
-        finite = delay[np.isfinite(delay)]
-        if finite.size:
-            self._max_delay_seen = max(self._max_delay_seen, float(np.abs(finite).max()))
-        stamps = self._stamps(column(1), batch, members[which[order]])
-        return members[which[order]], stamps, self._drives, {"state": column(2), "following": column(3), "delay": delay,
-                                                             "layout": column(5)}
-
-    def _fast_drive_path(self, definition: str) -> bool:
-        fast = self._drive_fast_path.get(definition)
-        if fast is None:
-            # fastcdr reads the current layout (playback_delay after following_error). An older
-            # DriveState without that field would have its next bytes read as the delay.
-            fast = self._drive_fast_path[definition] = not definition or bool(_PLAYBACK_DELAY_FIELD.search(definition))
-        return fast
-
-    def _trajectory(self, item) -> None:
-        try:
-            stamp, names, positions, velocities, accelerations, times = fastcdr.joint_trajectory(item.raw)
-        except fastcdr.FastPathError:
-            msg = item.message
-            stamp = int(msg.header.stamp.sec) + int(msg.header.stamp.nanosec) * 1e-9
-            names = list(msg.joint_names)
-            positions = [tuple(p.positions) for p in msg.points]
-            velocities = [tuple(p.velocities) for p in msg.points]
-            accelerations = [tuple(p.accelerations) for p in msg.points]
-            times = [int(p.time_from_start.sec) + int(p.time_from_start.nanosec) * 1e-9 for p in msg.points]
-        if not len(times):
-            return
-        order = self._order(names, item.topic)
-        need = max(order)
-
-        def column(rows):
-            if isinstance(rows, np.ndarray):
-                return rows[:, order] if rows.ndim == 2 and rows.shape[1] > need else None
-            if not all(len(r) > need for r in rows):
-                return None
-            return np.asarray(rows, dtype=float)[:, order]
-
-        q = column(positions)
-        if q is None:
-            raise AnalysisError(f"{item.topic}: a trajectory point lacks positions for {self.joint_names}")
-        start = self._stamp(stamp, item)
-        relative = np.asarray(times, dtype=float)
-        t = start + relative
-        qd, qdd = column(velocities), column(accelerations)
-        key = (q.tobytes(), relative.tobytes(), b"" if qd is None else qd.tobytes(),
-               b"" if qdd is None else qdd.tobytes())
-        cached = self._piece_cache.get(key)
-        if cached is not None:   # the same points as an earlier trajectory (a repeated block of cycles)
-            self._add_piece(_Piece(start, t, *cached))
-            return
-        kinematics = self.kinematics
-        X = np.array(kinematics.forward(q).X, dtype=float)
-        if not np.isfinite(X).any():
-            raise AnalysisError("forward kinematics failed for every planned sample (joint names or "
-                                "model mismatch?)")
-        if qd is None:
-            qd = _derivative(q, t)
-        if qdd is None:
-            qdd = _derivative(qd, t)
-        with np.errstate(all="ignore"):
-            Xd = kinematics.tool_velocities(q, X, qd)
-            Xdd = kinematics.tool_accelerations(q, X, qd, qdd)
-            torques = np.array(self.dynamics.torques(X, Xd, Xdd).total, dtype=float)
-        if len(self._piece_cache) >= PIECE_CACHE:
-            self._piece_cache.pop(next(iter(self._piece_cache)))
-        self._piece_cache[key] = (q, X, Xd, Xdd, torques)
-        self._add_piece(_Piece(start, t, q, X, Xd, Xdd, torques))
-
-    def _add_piece(self, piece: _Piece) -> None:
-        index = bisect.bisect_right([p.start for p in self._pieces], piece.start)
-        self._pieces.insert(index, piece)
-
-    def _pose(self, item) -> None:
-        msg = item.message
-        o, p = msg.pose.orientation, msg.pose.position
-        yaw = math.atan2(2.0 * (o.w * o.z + o.x * o.y), 1.0 - 2.0 * (o.y * o.y + o.z * o.z))
-        stamp = int(msg.header.stamp.sec) + int(msg.header.stamp.nanosec) * 1e-9
-        self._poses.add(self._stamp(stamp, item), (p.x, p.y, p.z, yaw))
-
     # -- events --------------------------------------------------------------------------------
     def _run(self) -> int:
         if not self.runs:
@@ -586,7 +286,7 @@ class CycleStream:
     def _event(self, item) -> list:
         msg = item.message
         event = int(msg.event)
-        stamp = self._stamp(int(msg.header.stamp.sec) + int(msg.header.stamp.nanosec) * 1e-9, item)
+        stamp = self.samples.stamp(int(msg.header.stamp.sec) + int(msg.header.stamp.nanosec) * 1e-9, item)
         index = int(msg.cycle_index)
         first_event = self._events_seen == 0
         self._events_seen += 1
@@ -659,7 +359,7 @@ class CycleStream:
     def _stop_start(self, run: int, end: float) -> float:
         """Start of the stop that ended a run: the last trajectory sent after its last cycle began."""
         after = self._last_start_in_run.get(run, self.runs[run].start)
-        starts = [p.start for p in self._pieces if math.isfinite(after) and after < p.start <= end]
+        starts = [p.start for p in self.samples.pieces if math.isfinite(after) and after < p.start <= end]
         return starts[-1] if starts else end
 
     def _close_superseded(self) -> list:
@@ -678,11 +378,11 @@ class CycleStream:
 
     # -- measuring -----------------------------------------------------------------------------
     def _margins(self) -> tuple[float, float]:
-        return self.settings.max_delay + PRE_MARGIN + self._max_delay_seen, POST_MARGIN
+        return self.settings.max_delay + PRE_MARGIN + self.samples.max_delay_seen, POST_MARGIN
 
     def _ready_stamp(self, pending: _Pending, batch: bool = True) -> float:
         """The measurements' stamp from which a pending cycle is measured."""
-        return pending.horizon() + POST_MARGIN + LATENCY + self._max_delay_seen + (BATCH if batch else 0.0)
+        return pending.horizon() + POST_MARGIN + LATENCY + self.samples.max_delay_seen + (BATCH if batch else 0.0)
 
     def _ready(self, pending: _Pending, batch: bool = True) -> bool:
         extra = BATCH if batch else 0.0
@@ -697,7 +397,7 @@ class CycleStream:
         out = []
         if not self._pending or not (everything or self._ready(self._pending[0])):
             return out
-        self._forward_missing(slice(None))
+        self.samples.forward_missing(slice(None))
         while self._pending and (everything or self._ready(self._pending[0], batch=False)):
             pending = self._pending.pop(0)
             out.append(self._measure(pending))
@@ -705,32 +405,27 @@ class CycleStream:
         return out
 
     def _trim(self) -> None:
-        held = len(self._measured) + len(self._playback) + len(self._drives) + len(self._poses) \
-            + sum(piece.t.size for piece in self._pieces)
-        self.peak_buffered = max(self.peak_buffered, held)
+        self.peak_buffered = max(self.peak_buffered, self.samples.held())
         pre, _ = self._margins()
         starts = [p.mark.start for p in self._pending]
         if self._open is not None:
             starts.append(self._open[2])
         keep = (min(starts) if starts else self.measured_until) - pre
-        for rows in (self._measured, self._playback, self._drives, self._poses):
-            rows.trim(keep)
-        while len(self._pieces) > 1 and self._pieces[1].start < keep and self._pieces[0].end < keep:
-            self._pieces.pop(0)
+        self.samples.drop_before(keep)
 
     def _measure(self, pending: _Pending):
         mark, run = pending.mark, pending.run
         pre, post = self._margins()
         horizon = pending.horizon()
-        lo, hi = mark.start - pre, horizon + post + self._max_delay_seen
-        window = self._window(run, mark, horizon, lo, hi)
+        lo, hi = mark.start - pre, horizon + post + self.samples.max_delay_seen
+        window = self.samples.window(run, mark, horizon, lo, hi)
         if window is None:
             return self._incident(run, mark.index, "no_plan", "no joint_trajectory or reference_pose "
                                   "covers the cycle", mark.start)
         if window.meas_t.size < 2:
             return self._incident(run, mark.index, "no_measurements", "no joint_states within the cycle",
                                   mark.start)
-        halted = self._drive_trouble(mark)
+        halted = self.samples.drive_trouble(mark)
         if halted:
             return self._incident(run, mark.index, "interrupted", halted, mark.start)
         alignment, steps = alignment_of(window)
@@ -744,7 +439,7 @@ class CycleStream:
         # Only marks on the plan's clock can be compared with the plan's own times (constant
         # alignment: the marks are the wall-clock estimates, off by the bridge's pauses).
         replaced = [] if steps is None else [
-            start for start in (p.start for p in self._pieces)
+            start for start in (p.start for p in self.samples.pieces)
             if plan_mark.start + 0.05 * mark.planned_duration < start < plan_mark.end - 0.05 * mark.planned_duration]
         if replaced:
             return self._incident(run, mark.index, "interrupted",
@@ -772,109 +467,6 @@ class CycleStream:
             report.reported_cycle_time = cycle_time
         else:
             self._metrics[(run, index)] = {"cycle_time": cycle_time}
-
-    def _drive_trouble(self, mark: CycleMark) -> str:
-        """Why the drives were not all in OPERATION_ENABLED during the cycle ('' if they were)."""
-        span = self._drives.span(mark.start, mark.end)
-        trouble = np.flatnonzero(self._drives["state"][span] != OPERATION_ENABLED)
-        if not trouble.size:
-            return ""
-        first = span.start + int(trouble[0])
-        fields = self._drive_layouts[int(self._drives["layout"][first])]
-        text = f"drive {fields['joint_name'] or '?'} {fields['state_name'] or fields['state']}"
-        if fields["last_emcy_code"]:
-            text += f" (EMCY 0x{fields['last_emcy_code']:04X} {fields['last_emcy_text']})".rstrip()
-        return f"{text} {self._drives.keys[first] - mark.start:.3f} s into the cycle"
-
-    def _window(self, run, mark, horizon, lo, hi) -> Window | None:
-        plan = self._plan_window(lo, hi)
-        if plan is None:
-            return None
-        t, q, X, Xd, Xdd, torques, pieces = plan
-        span = self._measured.span(lo, hi)
-        self._forward_missing(span)
-        meas_t = self._measured.keys[span]
-        if meas_t.size:
-            meas_q, meas_X = self._measured["q"][span], self._measured["X"][span]
-            meas_effort = self._measured["effort"][span]
-            if not np.isfinite(meas_effort).any():
-                meas_effort = None
-            if not np.all(np.diff(meas_t) > 0):   # one sample per instant
-                meas_t, unique = np.unique(meas_t, return_index=True)
-                meas_q, meas_X = meas_q[unique], meas_X[unique]
-                meas_effort = meas_effort[unique] if meas_effort is not None else None
-        else:
-            meas_q = meas_X = np.zeros((0, 4))
-            meas_effort = None
-        playback = None
-        span = self._playback.span(lo, hi)
-        if span.stop - span.start >= 2:
-            playback = DelaySteps(self._playback.keys[span], self._playback["delay"][span])
-        span = self._drives.span(lo, hi)
-        drive_t = drive_following = drive_delay = None
-        if span.stop > span.start:
-            drive_t = self._drives.keys[span]
-            drive_following = self._drives["following"][span]
-            if self._drive_has_delay:
-                drive_delay = self._drives["delay"][span]
-        return Window(run, mark, horizon, t, q, X, Xd, Xdd, torques, pieces, meas_t, meas_q, meas_X, meas_effort,
-                      playback, drive_t, drive_following, drive_delay)
-
-    def _forward_missing(self, span: slice) -> None:
-        """FK of the measured samples in span that do not have it yet (all at once: one batch)."""
-        missing = np.flatnonzero(~self._measured["has_X"][span].astype(bool))
-        if not missing.size:
-            return
-        rows = missing + (span.start or 0)
-        self._measured["X"][rows] = np.array(self.kinematics.forward(self._measured["q"][rows]).X, dtype=float)
-        self._measured["has_X"][rows] = True
-
-    def _plan_window(self, lo: float, hi: float):
-        """The plan in force over [lo, hi]: each trajectory until the next one starts."""
-        if self._pieces:
-            parts, pieces = [], []
-            last = -math.inf
-            for k, piece in enumerate(self._pieces):
-                if piece.end < lo or piece.start > hi:
-                    continue
-                until = self._pieces[k + 1].start if k + 1 < len(self._pieces) else math.inf
-                pieces.append((piece.start, piece.end))
-                if piece.ordered:   # the samples kept are one stretch: found by bisection
-                    t = piece.t
-                    first = max(int(np.searchsorted(t, last, side="right")), int(np.searchsorted(t, lo, side="left")))
-                    stop = min(int(np.searchsorted(t, until, side="left")), int(np.searchsorted(t, hi, side="right")))
-                    keep = slice(first, max(first, stop))
-                    found = stop > first
-                else:
-                    keep = (piece.t < until) & (piece.t > last) & (piece.t >= lo) & (piece.t <= hi)
-                    found = bool(keep.any())
-                if found:
-                    parts.append((piece, keep))
-                    last = float(piece.t[keep][-1])
-            if not parts:
-                return None
-            cat = lambda name: np.concatenate([getattr(p, name)[k] for p, k in parts])  # noqa: E731
-            return cat("t"), cat("q"), cat("X"), cat("Xd"), cat("Xdd"), cat("torques"), pieces
-        keys, rows = self._poses.window_keys(lo, hi)
-        if len(rows) < 2:
-            return None
-        t = np.asarray(keys, dtype=float)
-        X = np.asarray(rows, dtype=float)
-        t, first = np.unique(t, return_index=True)   # one pose per instant (cycles share ends)
-        X = X[first]
-        X[:, 3] = np.unwrap(X[:, 3])
-        Xd = _derivative(X, t)
-        Xdd = _derivative(Xd, t)
-        q = np.array(self.kinematics.inverse(X).q, dtype=float)
-        with np.errstate(all="ignore"):
-            torques = np.array(self.dynamics.torques(X, Xd, Xdd).total, dtype=float)
-        return t, q, X, Xd, Xdd, torques, []
-
-
-def _derivative(values: np.ndarray, t: np.ndarray) -> np.ndarray:
-    if t.size < 3:
-        return np.zeros_like(values)
-    return np.gradient(values, t, axis=0)
 
 
 __all__ = ["ALIGN_CONSTANT", "CycleStream", "Incident", "MeasuredCycle", "RunInfo"]
