@@ -29,6 +29,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 import numpy as np
@@ -44,7 +45,10 @@ def _seconds() -> float:
 
 PROBE_WINDOW, PROBE_SLEEP = 0.020, 0.002  # s: spin, then sleep (91 % duty, under the RT throttle)
 PROBE_PRIORITY = 80  # as the SYNC thread runs in stream()
-# Where the floor twin's deadlines fall, in periods after the stream's SYNCs (FloorTwin).
+# s before its start that each piece of a bus-process stream is submitted (the trajectory node: the
+# timing.start_delay a piece gets, 150 ms, and a piece a cycle of 0.28 s: about the same)
+PIECE_AHEAD = 0.3
+# Where the floor twin's deadlines fall, in periods after the SYNC loop's deadlines (FloorTwin).
 TWIN_PHASE = 0.0
 
 # argv: seconds, priority, window, sleep. Prints: longest gap (s), gaps > 1 ms, s spun, 1 if FIFO.
@@ -187,12 +191,13 @@ class FloorTwin:
     together: the same stalls, to the millisecond). There it runs one priority above the SYNC thread, so
     it never waits behind the bus process's own work (at the same priority it queues behind any SYNC
     tick still running at its deadline; under load 15 it then missed 580 periods to the stream's 162);
-    and on the stream's own grid (TWIN_PHASE 0: the send stamp of one of the stream's SYNCs, so its
-    deadlines fall tens of microseconds after the SYNC thread's). The host's stalls here (1-3 ms, some
-    longer) cost a period or not depending on where the deadlines fall: half a period out of phase (as
-    it ran until 2026-12-24 23:40) the twin and the stream sampled different instants, and the same
-    stall counted for one and not for the other (misses a minute on either side by chance). At the
-    shared deadline the twin goes first, for microseconds, and never waits behind a SYNC tick."""
+    and on the SYNC loop's own deadlines (grid: their origin, DriveMaster.sync_deadlines; TWIN_PHASE 0),
+    over the stream's own window (bus_process_stream). The host's stalls here (1-3 ms, some longer) cost
+    a period or not depending on where the deadlines fall: half a period out of phase (as it ran until
+    2026-12-24 23:40; then on a SYNC's send stamp, 0.1-0.2 ms after its deadline) the twin and the
+    stream sampled different instants, and the same stall counted for one and not for the other (misses
+    a minute on either side by chance). At the shared deadline the twin goes first, for microseconds,
+    and never waits behind a SYNC tick."""
 
     def __init__(self, period: float, seconds: float, priority: int, cpu: int = -1, grid: float = 0.0):
         self._directory = tempfile.TemporaryDirectory(prefix="par4_twin_")
@@ -409,9 +414,55 @@ def adept_plan(q_now: np.ndarray, seconds: float):
         parts.append((q1[keep], qd1[keep], qdd1[keep]))
     times = np.concatenate(parts_t)
     q, qd, qdd = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    # where each piece (the lead-in, then each cycle) begins: the node sends one per cycle; a cycle after
+    # the first begins on the junction sample, kept once, as the previous cycle's last
+    firsts = np.cumsum([0] + [len(t) for t in parts_t[:-1]])
+    piece_starts = [int(first) - (1 if part >= 2 else 0) for part, first in enumerate(firsts)]
     info = {"peaks": checked.tool_peaks, "duration": duration, "count": count, "time_scaling": checked.time_scaling,
-            "limits": limits, "cycles_start": LEAD_IN, "cycles_end": LEAD_IN + count * duration}
+            "limits": limits, "cycles_start": LEAD_IN, "cycles_end": LEAD_IN + count * duration,
+            "piece_starts": piece_starts}
     return times, q, qd, qdd, info
+
+
+def plan_pieces(times, q, qd, qdd, piece_starts):
+    """The plan as the trajectory node sends it: one piece per cycle (and the lead-in), each from its
+    first sample to the next piece's (the junction sample in both): (offset s, times from 0, q, qd, qdd)."""
+    bounds = list(piece_starts) + [len(times) - 1]
+    pieces = []
+    for first, last in zip(bounds, bounds[1:]):
+        if last <= first:
+            continue
+        part = slice(first, last + 1)
+        pieces.append((float(times[first]), times[part] - times[first], q[part], qd[part], qdd[part]))
+    return pieces
+
+
+class PieceFeeder:
+    """Submits a plan's pieces to the bus process from a thread of this process, each `ahead` s before
+    it starts at `origin` + its offset, as the trajectory node publishes them during a goal: the bus
+    process takes pieces while it streams, as it does in use. Refusals are kept (refused)."""
+
+    def __init__(self, bus, pieces, origin: float, ahead: float):
+        self.bus, self.pieces, self.origin, self.ahead = bus, pieces, origin, ahead
+        self.refused: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-pieces", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        for offset, t, q, qd, qdd in self.pieces:
+            if self._stop.wait(max(0.0, self.origin + offset - self.ahead - time.monotonic())):
+                return
+            try:
+                code, message = self.bus.submit_trajectory(t, q, qd, qdd, start_time=self.origin + offset)
+            except Exception as error:  # noqa: BLE001 - reported with the figures
+                code, message = None, repr(error)
+            if code != 1:
+                self.refused.append(f"piece at {offset:.3f} s: {message}")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
 
 
 def tool_peaks_felt(model: Par4Model, times, q, spacing: float = FELT_SPACING) -> tuple[float, float, float]:
@@ -467,17 +518,19 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         every = max(1, round(FELT_SPACING * 4000.0))  # the drives' loop runs at 4 kHz (sim_drive)
         # the drives' own samples only, their memory taken now (see record_arms)
         bus.sims.record_arms(True, every, sync_trace=False, capacity=round((seconds + LEAD_IN + 5.0) / FELT_SPACING))
-        began = time.monotonic()
-        code, message = bus.submit_trajectory(*plan)
-        if code != 1:
-            raise RuntimeError(f"trajectory rejected: {message}")
-        start = bus.stats
+        # The twin runs over the stream's own window: from just before the submission (what that costs
+        # the bus is the stream's) to the end of the plan, on the SYNC loop's deadlines.
+        window = 2 * PIECE_AHEAD + info["cycles_end"] + 0.2
         floor = None
         if twin:
-            _, sync_sent, _ = bus.sync_plan_time(time.monotonic())  # (a SYNC's stamp: its deadline plus tens of microseconds)
-            floor = FloorTwin(period, seconds, PROBE_PRIORITY + 1, cpu=params["realtime_cpu"],
-                              grid=sync_sent + TWIN_PHASE * period)
-        time.sleep(seconds / 2)
+            origin, _ = bus.sync_deadlines
+            floor = FloorTwin(period, window, PROBE_PRIORITY + 1, cpu=params["realtime_cpu"],
+                              grid=origin + TWIN_PHASE * period)
+        start = bus.stats
+        # the plan's time 0 (a little ahead: its first piece must not be late)
+        began = time.monotonic() + 2 * PIECE_AHEAD
+        feeder = PieceFeeder(bus, plan_pieces(*plan, info["piece_starts"]), began, PIECE_AHEAD)
+        time.sleep(max(0.0, began - time.monotonic()) + seconds / 2)
         before = bus.stats
         stopped, resumed = stop_this_process(stall)
         after = bus.stats
@@ -486,6 +539,10 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         # ticks, a minute of arm samples): only once the stream has played out.
         while time.monotonic() < began + info["cycles_end"] + 0.2 + bus.player.stream_delay:
             time.sleep(0.05)
+        feeder.stop()
+        if feeder.refused:
+            raise RuntimeError("trajectory pieces refused: " + "; ".join(feeder.refused[:3]))
+        floor_result = floor.result() if floor is not None else None  # (once the twin has ended)
         end = bus.stats
         lateness_p99 = bus.lateness_percentile(99, last=end.ticks - start.ticks)
         lateness_p50 = bus.lateness_percentile(50, last=end.ticks - start.ticks)
@@ -508,7 +565,7 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
             "p99_ms": lateness_p99 * 1e3, "p50_ms": lateness_p50 * 1e3,
             "max_stall_ms": max(stalls, default=0.0) * 1e3, "stalls": len(stalls),
             "delay_s": end.playback_delay - start.playback_delay, "faults": faults,
-            "floor": floor.result() if floor is not None else None,
+            "floor": floor_result,
             "stall_missed": after.missed_periods - before.missed_periods, "stall_s": resumed - stopped,
             "stall_ticks": after.ticks - before.ticks, "accel_planned": info["peaks"]["acceleration"],
             "jerk_planned": info["peaks"]["jerk"], "accel_felt": felt, "jerk_felt": felt_jerk,

@@ -41,7 +41,7 @@ MASTER_CALLS = frozenset({"open", "boot", "enable", "disable", "halt", "reset_fa
                           "snapshot", "submit_trajectory", "lateness_percentile", "unhomed_joints",
                           "measurements_since", "submit_gripper_switch", "sync_plan_time"})
 MASTER_ATTRIBUTES = frozenset({"measurement", "mode", "faults", "commanded", "fault_log", "booted", "boot_error",
-                               "bus_state", "homed", "calibrated", "events"})
+                               "bus_state", "homed", "calibrated", "events", "sync_deadlines"})
 PLAYER_CALLS = frozenset({"continuing", "expected_at", "shift"})
 SIM_CALLS = frozenset({"inject_fault", "set_heartbeat", "freeze_tpdos", "record_arms", "arm_trace", "output_log",
                        "arm_samples", "extrapolated_periods"})

@@ -304,6 +304,8 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, K
         self._set_all = frozenset((k, pdo) for k in range(n) for pdo in (0, 1))
         self._set_tick, self._set_time, self._set_missing, self._set_values = -1, math.nan, set(), None
         self._stall_spans: collections.deque = collections.deque(maxlen=256)  # (start, end) master clock
+        # (origin, period) of the SYNC loop's deadlines, origin + k * period (master clock), once it runs
+        self.sync_deadlines: Optional[tuple[float, float]] = None
         # Missed periods the drives bridge by extrapolation (streaming._sync_loop); 0: the stream pauses.
         self.extrapolation_periods = int(config.extrapolation_time / config.sync_period + 1e-9)
         self._step_periods = 1  # periods the next setpoint's step limit spans (more after bridged periods)

@@ -200,6 +200,7 @@ class StreamingMixin:
         period, busy = self.config.sync_period, self.config.busy_wait
         clock, stop = self.clock, self._sync_stop
         start = clock()
+        self.sync_deadlines = (start, period)  # this loop's deadlines: start + k * period
         k = 1
         while not stop.is_set():
             deadline = start + k * period
