@@ -761,7 +761,7 @@ def run() -> list[Figure]:
                                   f"C twin of the SYNC schedule (clock_nanosleep to each deadline, "
                                   f"{'SCHED_FIFO ' + str(PROBE_PRIORITY + 1) if floor['fifo'] else 'normal scheduling'} "
                                   f"{pinned}: one above the SYNC thread, so it never waits behind the bus process's own "
-                                  f"work, its deadlines those of the SYNC thread, tens of us after) beside the bus-process "
+                                  f"work, on the SYNC thread's deadlines) beside the bus-process "
                                   f"stream: what this machine allows on that CPU "
                                   f"(the host stalls each virtual CPU on its own); longest lateness {floor['max_ms']:.1f} ms"))
             figures.append(Figure(f"can_{label}_floor_missed", float(floor["missed"]), "periods",
