@@ -41,22 +41,38 @@ class RecordingBus:
         return 1, "accepted"
 
 
+def wait_for_calls(bus, count, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while len(bus.calls) < count and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
 def test_each_piece_goes_ahead_of_its_start_at_the_plans_time():
-    pieces = [(0.0, np.arange(3) * 0.1, None, None, None), (0.2, np.arange(3) * 0.1, None, None, None),
-              (0.4, np.arange(3) * 0.1, None, None, None)]
-    bus, origin, ahead = RecordingBus(), time.monotonic() + 0.3, 0.15
+    pieces = [(0.0, np.arange(3) * 0.1, None, None, None), (0.3, np.arange(3) * 0.1, None, None, None),
+              (0.6, np.arange(3) * 0.1, None, None, None)]
+    bus, origin, ahead = RecordingBus(), time.monotonic() + 0.6, 0.5
     feeder = PieceFeeder(bus, pieces, origin, ahead)
-    time.sleep(0.9)
+    wait_for_calls(bus, len(pieces))
     feeder.stop()
     assert [start for _, start, _ in bus.calls] == [origin + offset for offset, *_ in pieces]
     for (sent, start, _), (offset, *_) in zip(bus.calls, pieces):
-        assert start - ahead - 0.005 <= sent < start  # not before its time to go, never after its start
+        assert start - ahead - 0.005 <= sent < start  # not before its time to go, before its start
     assert not feeder.refused
 
 
 def test_a_refused_piece_is_reported():
     pieces = [(0.0, np.arange(3) * 0.1, None, None, None), (0.05, np.arange(3) * 0.1, None, None, None)]
-    feeder = PieceFeeder(RecordingBus(refuse_after=1), pieces, time.monotonic() + 0.05, 0.05)
-    time.sleep(0.3)
+    bus = RecordingBus(refuse_after=1)
+    feeder = PieceFeeder(bus, pieces, time.monotonic() + 0.5, 0.45)
+    wait_for_calls(bus, len(pieces))
     feeder.stop()
     assert feeder.refused == ["piece at 0.050 s: drives not enabled"]
+
+
+def test_a_piece_accepted_after_its_start_is_reported():
+    pieces = [(0.0, np.arange(3) * 0.1, None, None, None)]
+    bus = RecordingBus()
+    feeder = PieceFeeder(bus, pieces, time.monotonic() - 0.2, 0.1)  # its time to go long past
+    wait_for_calls(bus, 1)
+    feeder.stop()
+    assert len(feeder.refused) == 1 and "after its start" in feeder.refused[0], feeder.refused

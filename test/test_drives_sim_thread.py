@@ -8,17 +8,22 @@ busy interpreter does, then lets it catch up:
   master pairs them with that SYNC and not with a later one sent meanwhile (DriveMaster._answered_sync);
 - master heartbeats that waited in the drives' queue were received in time: no heartbeat event
   (EMCY 0x8130) for a consumer time that ran out only in the thread's backlog;
-- a master that really falls silent is still a heartbeat event (the check is not simply off).
+- a master that really falls silent is still a heartbeat event (the check is not simply off);
+- an RPDO handled late arrived when it was sent (an interpolation record counts from then);
+- what the drives send reaches the bus in the order of its stamps: the master reads the bus in order
+  (its receive horizon), so nothing sent now may overtake answers stamped in the past.
 
 Lock-step drives stay inline (test_drives_tick: their frames byte for byte as before)."""
 import contextlib
+import struct
+import threading
 import time
 
 import pytest
 from drives_fixtures import MODEL, bridge_parameters
 
-from par4_ros.drives import emcy, factory
-from par4_ros.drives.boot import PDO_INVALID, TPDO_MAPPINGS, TPDO_NO_RTR
+from par4_ros.drives import cia402, emcy, factory
+from par4_ros.drives.boot import PDO_INVALID, RPDO_MAPPING, TPDO_MAPPINGS, TPDO_NO_RTR
 from par4_ros.drives.sim_drive_set import ANSWER_DELAY
 from par4_ros.drives.virtual_bus import FastVirtualBus
 from test_drives_ip_buffer import sdo_write
@@ -26,6 +31,7 @@ from test_drives_ip_buffer import sdo_write
 MASTER = 127
 SYNC = 0x080
 HELD = 0.03  # s the drives' thread is held: 30 periods at 1 kHz, far beyond a SYNC period
+RPDO_FORMAT = struct.Struct("<Hih")  # RPDO_MAPPING: controlword, target position, torque offset
 
 
 @contextlib.contextmanager
@@ -40,7 +46,7 @@ def wall_clock_drives():
     try:
         for node_id, drive in sims.drives.items():
             with drive.lock:
-                map_tpdos(drive, node_id)
+                map_pdos(drive, node_id)
         probe.send_frame(0x000, bytes([0x01, 0]))  # NMT start all: TPDOs at each SYNC
         assert sims.drain()
         while probe.recv(timeout=0.0) is not None:
@@ -51,16 +57,17 @@ def wall_clock_drives():
         probe.shutdown()
 
 
-def map_tpdos(drive, node_id):
-    """TPDO1 and TPDO2 as our master's boot maps them (CiA 301: invalid, mapping, valid), synchronous."""
-    for n, entries in enumerate(TPDO_MAPPINGS):
-        cob_id = 0x180 + 0x100 * n + node_id
-        sdo_write(drive, 0x1800 + n, 1, PDO_INVALID | TPDO_NO_RTR | cob_id)
-        sdo_write(drive, 0x1A00 + n, 0, 0)
+def map_pdos(drive, node_id):
+    """RPDO1, TPDO1 and TPDO2 as our master's boot maps them (CiA 301: invalid, mapping, valid), synchronous."""
+    used = [(0x1400, 0x1600, 0x200 + node_id, RPDO_MAPPING, 0)] + [
+        (0x1800 + n, 0x1A00 + n, 0x180 + 0x100 * n + node_id, entries, TPDO_NO_RTR) for n, entries in enumerate(TPDO_MAPPINGS)]
+    for comm, mapping, cob_id, entries, flags in used:
+        sdo_write(drive, comm, 1, PDO_INVALID | flags | cob_id)
+        sdo_write(drive, mapping, 0, 0)
         for sub, (index, bits) in enumerate(entries, start=1):
-            sdo_write(drive, 0x1A00 + n, sub, (index << 16) | bits)
-        sdo_write(drive, 0x1A00 + n, 0, len(entries))
-        sdo_write(drive, 0x1800 + n, 1, TPDO_NO_RTR | cob_id)
+            sdo_write(drive, mapping, sub, (index << 16) | bits)
+        sdo_write(drive, mapping, 0, len(entries))
+        sdo_write(drive, comm, 1, flags | cob_id)
 
 
 @contextlib.contextmanager
@@ -110,27 +117,36 @@ def supervise_master(sims, consumer=0.1):
             sdo_write(drive, 0x6007, 0, 3)
 
 
-def heard_master(sims, probe, consumer=0.1):
-    """The drives supervise our master (its consumer time `consumer` s) and have heard it for 60 ms."""
-    supervise_master(sims, consumer)
-    for _ in range(3):
-        probe.send_frame(0x700 + MASTER, bytes([0x05]))
-        time.sleep(0.02)
-
-
 def heartbeat_events(sims, frames):
     codes = [emcy.decode(m.arbitration_id - 0x80, bytes(m.data)).code for m in frames
              if 0x81 <= m.arbitration_id <= 0xFF and len(m.data) == 8]
     return sum(drive.master_watch.events for drive in sims.drives.values()), codes
 
 
+@contextlib.contextmanager
+def master_heartbeats(probe, period=0.02):
+    """Our master's heartbeat every `period` s from a thread of its own, for the block."""
+    stop = threading.Event()
+
+    def beat():
+        while not stop.is_set():
+            probe.send_frame(0x700 + MASTER, bytes([0x05]))
+            stop.wait(period)
+    thread = threading.Thread(target=beat, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+
+
 def test_master_heartbeats_queued_behind_a_busy_drive_thread_were_received_in_time():
-    with wall_clock_drives() as (sims, probe):
-        heard_master(sims, probe)
-        with drives_held(sims):  # 0.3 s, three consumer times, with a heartbeat every 20 ms
-            for _ in range(15):
-                probe.send_frame(0x700 + MASTER, bytes([0x05]))
-                time.sleep(0.02)
+    with wall_clock_drives() as (sims, probe), master_heartbeats(probe):
+        supervise_master(sims, consumer=0.1)
+        time.sleep(0.06)
+        with drives_held(sims):
+            time.sleep(0.3)  # three consumer times, heartbeats queued meanwhile
         assert sims.drain()
         time.sleep(0.05)  # the drives' timer runs again (every 10 ms) once caught up
         events, codes = heartbeat_events(sims, received(probe))
@@ -139,9 +155,50 @@ def test_master_heartbeats_queued_behind_a_busy_drive_thread_were_received_in_ti
 
 def test_a_master_that_falls_silent_is_still_a_heartbeat_event():
     with wall_clock_drives() as (sims, probe):
-        heard_master(sims, probe)
+        with master_heartbeats(probe):
+            supervise_master(sims, consumer=0.1)
+            time.sleep(0.06)
+        frames = []
         deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline and heartbeat_events(sims, [])[0] < len(sims.drives):
+        while time.monotonic() < deadline:
+            frames += received(probe)
+            events, codes = heartbeat_events(sims, frames)
+            if events == len(sims.drives) and codes.count(0x8130) == len(sims.drives):
+                break
             time.sleep(0.01)
-        events, codes = heartbeat_events(sims, received(probe))
         assert events == len(sims.drives) and codes.count(0x8130) == len(sims.drives), codes
+
+
+def test_an_rpdo_handled_late_arrived_when_it_was_sent():
+    with wall_clock_drives() as (sims, probe):
+        arrivals = {}
+        for node_id, drive in sims.drives.items():
+            def on_rpdo(cob_id, data, arrived=None, node_id=node_id, original=drive.on_rpdo):
+                arrivals[node_id] = arrived
+                return original(cob_id, data, arrived)
+            drive.on_rpdo = on_rpdo
+        with drives_held(sims):
+            sent = {node_id: probe.send_frame(0x200 + node_id, RPDO_FORMAT.pack(0, 1000, 0)) for node_id in sims.drives}
+            time.sleep(HELD)
+        assert sims.drain()
+        for node_id in sims.drives:
+            assert arrivals[node_id] == pytest.approx(sent[node_id], abs=1e-4)  # not when the thread got to it
+
+
+def test_what_the_drives_send_goes_on_the_bus_in_the_order_of_its_stamps():
+    with wall_clock_drives() as (sims, probe):
+        for drive in sims.drives.values():
+            with drive.lock:
+                sdo_write(drive, cia402.HEARTBEAT_PRODUCER_TIME, 0, 5)  # a heartbeat every 5 ms
+        time.sleep(0.02)
+        received(probe)
+        with drives_held(sims):  # SYNCs wait for the drives' thread; their heartbeats come due meanwhile
+            for _ in range(10):
+                probe.send_frame(SYNC, b"")
+                time.sleep(0.005)
+        assert sims.drain()
+        time.sleep(0.02)
+        frames = received(probe)
+        assert sum(1 for m in frames if 0x701 <= m.arbitration_id <= 0x77F) >= len(sims.drives)
+        stamps = [m.timestamp for m in frames]
+        assert stamps == sorted(stamps), [(hex(m.arbitration_id), m.timestamp) for m in frames][:20]

@@ -207,6 +207,9 @@ class FloorTwin:
             [binary, str(seconds), str(period), str(priority), str(cpu), repr(grid)], stdout=subprocess.PIPE,
             text=True)
 
+    def running(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
     def result(self) -> dict | None:
         if self.process is None:
             return None
@@ -440,7 +443,8 @@ def plan_pieces(times, q, qd, qdd, piece_starts):
 class PieceFeeder:
     """Submits a plan's pieces to the bus process from a thread of this process, each `ahead` s before
     it starts at `origin` + its offset, as the trajectory node publishes them during a goal: the bus
-    process takes pieces while it streams, as it does in use. Refusals are kept (refused)."""
+    process takes pieces while it streams, as it does in use. Refusals, and pieces accepted only after
+    their start (played from their arrival), are kept (refused)."""
 
     def __init__(self, bus, pieces, origin: float, ahead: float):
         self.bus, self.pieces, self.origin, self.ahead = bus, pieces, origin, ahead
@@ -459,6 +463,10 @@ class PieceFeeder:
                 code, message = None, repr(error)
             if code != 1:
                 self.refused.append(f"piece at {offset:.3f} s: {message}")
+            elif time.monotonic() > self.origin + offset:
+                # accepted after its start: it played from its arrival, not as planned
+                self.refused.append(f"piece at {offset:.3f} s: accepted {time.monotonic() - self.origin - offset:.3f} s "
+                                    f"after its start")
 
     def stop(self) -> None:
         self._stop.set()
@@ -527,6 +535,8 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
             floor = FloorTwin(period, window, PROBE_PRIORITY + 1, cpu=params["realtime_cpu"],
                               grid=origin + TWIN_PHASE * period)
         start = bus.stats
+        bus.sims.backlog()  # (from now on)
+        twin_ends = time.monotonic() + window
         # the plan's time 0 (a little ahead: its first piece must not be late)
         began = time.monotonic() + 2 * PIECE_AHEAD
         feeder = PieceFeeder(bus, plan_pieces(*plan, info["piece_starts"]), began, PIECE_AHEAD)
@@ -537,13 +547,19 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         time.sleep(max(0.0, seconds / 2 - (resumed - stopped)))
         # Whatever this process asks for costs the bus process time (a percentile over a minute of
         # ticks, a minute of arm samples): only once the stream has played out.
+        # The stream's count ends with the twin's (read as it exits: the same window), then the stream
+        # plays out for the arms.
+        time.sleep(max(0.0, twin_ends - 0.05 - time.monotonic()))
+        while floor is not None and floor.running():
+            time.sleep(0.001)
+        end = bus.stats
+        drives_lag, _ = bus.sims.backlog()  # over the same window
         while time.monotonic() < began + info["cycles_end"] + 0.2 + bus.player.stream_delay:
             time.sleep(0.05)
         feeder.stop()
         if feeder.refused:
-            raise RuntimeError("trajectory pieces refused: " + "; ".join(feeder.refused[:3]))
-        floor_result = floor.result() if floor is not None else None  # (once the twin has ended)
-        end = bus.stats
+            raise RuntimeError("trajectory pieces refused or late: " + "; ".join(feeder.refused[:3]))
+        floor_result = floor.result() if floor is not None else None
         lateness_p99 = bus.lateness_percentile(99, last=end.ticks - start.ticks)
         lateness_p50 = bus.lateness_percentile(50, last=end.ticks - start.ticks)
         samples = bus.sims.arm_samples()
@@ -572,6 +588,7 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
             "accel_planned_estimated": planned_est, "jerk_planned_estimated": planned_jerk_est,
             "accel_peak_at": when - began, "extrapolated": extrapolated, "buffered": buffered,
             "drive_mode": drive_mode, "lead_ms": params.get("ip_buffer_lead", 0.0) * 1e3, "cycles": info["count"],
+            "drives_lag_ms": drives_lag * 1e3,
             "cycle_s": info["duration"], "limits": info["limits"]}
 
 
@@ -751,7 +768,8 @@ def run() -> list[Figure]:
         figures.append(Figure(f"can_{label}_p99_late_ms", result["p99_ms"], "ms",
                               "goal <= floor + 0.1; lateness of served SYNC ticks. " + note))
         figures.append(Figure(f"can_{label}_missed", float(result["missed"]), "periods",
-                              "goal <= floor + 2; SYNC periods skipped because the loop woke more than a period late"))
+                              "goal <= floor + 2; SYNC periods skipped because the loop woke more than a period late "
+                              f"(the simulated drives' own thread at most {result['drives_lag_ms']:.1f} ms behind the bus)"))
         figures.append(Figure(f"can_{label}_inprocess_missed", float(reference["missed"]), "periods",
                               f"the reference layout (one process), same seconds, same priority, run after the "
                               f"bus-process stream; floor then {_floor_text(reference['floor'])}"))

@@ -404,17 +404,19 @@ class SimulatedDrive:
         self.segment_jerk = self.acceleration_peak = 0.0
         self.segment_elapsed = 0.0
 
-    def _push_record(self, counts: int) -> None:
+    def _push_record(self, counts: int, arrived: float | None = None) -> None:
         """A record (0x60C1:01, with the torque offset of the same RPDO if 0x60C4:05 says so) into the
         input buffer, stamped with its arrival on the drive's clock. While ip mode is inactive records are
-        not kept (interpolation starts from an empty buffer; the master streams while enabling too)."""
+        not kept (interpolation starts from an empty buffer; the master streams while enabling too).
+        arrived: when it came on the bus, if handled later (the drives' own thread); None: now."""
         if not self.ip_active:
             return
         while self._records_owed and len(self.ip_buffer) >= self.ip_buffer.actual_size:
             self._records_owed -= 1  # a full buffer after an underrun: its oldest record is a slot's past
             self.ip_buffer.late += 1
             self.ip_buffer.pop()
-        self.ip_buffer.push(-math.inf if self.lockstep else self.clock(), counts, self.pending_torque_offset)
+        when = -math.inf if self.lockstep else (self.clock() if arrived is None else arrived)
+        self.ip_buffer.push(when, counts, self.pending_torque_offset)
 
     def inject_fault(self, code: int, send: Callable[[int, bytes], None]) -> None:
         """A drive fault: fault reaction (power stage off, brake), FAULT, EMCY with `code`."""
@@ -435,8 +437,8 @@ class SimulatedDrive:
         self.reference = self.segment_start = self.segment_end = self.q
 
     # -- cyclic ---------------------------------------------------------------------------------
-    def on_rpdo(self, cob_id: int, data: bytes) -> bool:
-        """Store an RPDO's values; False if its length does not match the mapping (ignored)."""
+    def on_rpdo(self, cob_id: int, data: bytes, arrived: float | None = None) -> bool:
+        """Store an RPDO's values (arrived: as _push_record); False if its length does not match the mapping."""
         layout = self.rpdo_layouts.get(cob_id)
         if layout is None or self.nmt_state != NMT_OPERATIONAL:
             return False
@@ -455,7 +457,7 @@ class SimulatedDrive:
             elif index == cia402.INTERPOLATION_DATA_RECORD:
                 record = value
         if record is not None:
-            self._push_record(record)  # after the whole RPDO: its torque offset goes with the record
+            self._push_record(record, arrived)  # after the whole RPDO: its torque offset goes with the record
         self.rpdo_count += 1
         return True
 

@@ -52,6 +52,7 @@ class SimulatedDriveSet:
         self.inline = inline
         # off inline: (id, bytes, wall stamp, monotonic send time) or (can.Message, monotonic send time)
         self._deferred: queue.SimpleQueue = queue.SimpleQueue()
+        self.lag = 0.0  # see backlog()
         from can.interfaces.virtual import channels_lock
         receiver = _InlineReceiver(self._handle, self._handle_frame) if inline else \
             _InlineReceiver(self._defer_message, self._defer_frame)  # enqueued in the sender's thread
@@ -199,6 +200,7 @@ class SimulatedDriveSet:
             if item is None:
                 pass
             elif len(item) == 4:
+                self.lag = max(self.lag, time.monotonic() - item[3])
                 self._handle_frame(*item)
             elif len(item) == 2:
                 self._handle(*item)
@@ -209,13 +211,25 @@ class SimulatedDriveSet:
                 next_check = now + HEARTBEAT_WAKE
                 for drive in self.drives.values():
                     with drive.lock:
-                        drive.supervise(now, self.send)
+                        try:
+                            drive.supervise(now, self.send)
+                        except Exception:  # the drives' thread must not die: count it as handling does
+                            self.bad_frames += 1
+
+    def backlog(self) -> tuple[float, int]:
+        """(the longest s a frame waited for the drives' thread since the last call, frames waiting now);
+        (0, 0) inline. A wait longer than the master's tpdo_stale_periods is a quick stop, as a late
+        drive's would be."""
+        lag, self.lag = self.lag, 0.0
+        return lag, self._deferred.qsize()
 
     def drain(self, timeout: float = 2.0) -> bool:
         """Wait until the drives have handled every frame sent to them so far (at once when inline);
         False if that took longer than `timeout` s. For tests that look at a drive after sending."""
         if self.inline:
             return True
+        if not any(thread.name == "sim-drives-rx" and thread.is_alive() for thread in self._threads):
+            return False
         done = threading.Event()
         self._deferred.put((done,))
         return done.wait(timeout)
@@ -246,11 +260,11 @@ class SimulatedDriveSet:
     def _dispatch_frame(self, cob_id: int, data: bytes, timestamp: float, sent: float | None = None) -> None:
         """One frame for the drives; sent: when it went on the bus (monotonic) if handled later than
         that (the drives' own thread), None if now (inline)."""
+        # Off inline, what the drives send in answer carries the instant they would have sent it (not
+        # later than frames answering what came after it: the master's receive horizon is in order).
+        send = self.send if sent is None else self._answering(timestamp)
         if cob_id == SYNC_COB_ID:
-            if sent is None:
-                now, send = time.monotonic(), self.send
-            else:
-                now, send = sent, self._answering(timestamp)
+            now = time.monotonic() if sent is None else sent
             for drive in self.drives.values():
                 with drive.lock:
                     drive.on_sync(now, send)
@@ -271,7 +285,7 @@ class SimulatedDriveSet:
             for drive in self.drives.values():
                 if target in (0, drive.node_id):
                     with drive.lock:
-                        drive.on_nmt(command, self.send)
+                        drive.on_nmt(command, send)
             return
         node_id = cob_id & 0x7F
         if cob_id - node_id == 0x600 and node_id in self.drives:
@@ -284,7 +298,7 @@ class SimulatedDriveSet:
         for drive in self.drives.values():
             if cob_id in drive.rpdo_layouts:
                 with drive.lock:
-                    if not drive.on_rpdo(cob_id, data):
+                    if not drive.on_rpdo(cob_id, data, sent):
                         self.bad_frames += 1
                 return
         if cob_id - node_id == 0x700 and node_id not in self.drives and len(data) == 1:
@@ -292,7 +306,7 @@ class SimulatedDriveSet:
             now = time.monotonic() if sent is None else sent
             for drive in self.drives.values():
                 with drive.lock:
-                    drive.on_heartbeat(node_id, now, self.send)
+                    drive.on_heartbeat(node_id, now, send)
             return
         self.ignored_frames += 1
 
@@ -309,7 +323,10 @@ class SimulatedDriveSet:
                     if self.inline:
                         # the heartbeat consumer's timer without SYNC (off inline: the drives' thread, _receive_loop)
                         drive.supervise(now, self.send)
-                    self._heartbeat(drive, now)
+                    if self.inline or self._deferred.empty():
+                        # (while frames wait for the drives' thread, its SYNC answers carry the heartbeats
+                        # due: one sent now would overtake them, and the master reads the bus in order)
+                        self._heartbeat(drive, now)
                     if drive.heartbeat_time > 0 and drive.heartbeat_enabled:
                         due = min(due, drive.next_heartbeat)
             wait = min(max(due - time.monotonic(), 0.0005), HEARTBEAT_WAKE)
