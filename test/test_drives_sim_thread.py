@@ -202,3 +202,29 @@ def test_what_the_drives_send_goes_on_the_bus_in_the_order_of_its_stamps():
         assert sum(1 for m in frames if 0x701 <= m.arbitration_id <= 0x77F) >= len(sims.drives)
         stamps = [m.timestamp for m in frames]
         assert stamps == sorted(stamps), [(hex(m.arbitration_id), m.timestamp) for m in frames][:20]
+
+
+def test_an_answer_outside_a_sync_is_stamped_as_sent_too():
+    """A master heard again after a heartbeat event: the drives clear their communication error (EMCY
+    0x0000) in answer to that heartbeat, stamped just after it, so the TPDOs of a SYNC sent after it
+    come after it on the bus, however late the drives' thread got to both."""
+    with wall_clock_drives() as (sims, probe):
+        with master_heartbeats(probe):
+            supervise_master(sims, consumer=0.1)
+            time.sleep(0.06)
+        deadline = time.monotonic() + 2.0
+        while heartbeat_events(sims, [])[0] < len(sims.drives) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.02)
+        received(probe)
+        with drives_held(sims):
+            probe.send_frame(0x700 + MASTER, bytes([0x05]))  # heard again: EMCY 0x0000 in answer
+            time.sleep(0.005)
+            probe.send_frame(SYNC, b"")
+            time.sleep(HELD)
+        assert sims.drain()
+        frames = received(probe)
+        _, codes = heartbeat_events(sims, frames)
+        assert codes.count(0x0000) == len(sims.drives), codes
+        stamps = [m.timestamp for m in frames]
+        assert stamps == sorted(stamps), [(hex(m.arbitration_id), m.timestamp) for m in frames]
