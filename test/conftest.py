@@ -58,15 +58,15 @@ def executor(ros):
 
     from rclpy.executors import MultiThreadedExecutor
 
+    from background_spin import BackgroundSpin
+
     executor = MultiThreadedExecutor(num_threads=4)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
+    spin = BackgroundSpin(executor)
     yield executor
-    executor.shutdown(timeout_sec=2.0)
+    spin.stop()
     for node in list(executor.get_nodes()):
         executor.remove_node(node)
         node.destroy_node()
-    thread.join(timeout=2.0)
 
 
 

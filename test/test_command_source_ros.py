@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 
+from background_spin import BackgroundSpin
 from helpers import direct_group, wait_for
 
 rclpy = pytest.importorskip("rclpy")
@@ -148,8 +149,7 @@ def stack(ros):
     watcher = Watcher(NAMESPACE)
     for node in (bridge, trajectory, watcher, stranger):
         executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
+    spin = BackgroundSpin(executor)
     try:
         assert wait_until(lambda: len(watcher.positions) > 5, 10.0), "no joint_states"
         response = watcher.call("enable")
@@ -157,14 +157,13 @@ def stack(ros):
         assert wait_until(watcher.enabled, 10.0), "drives not enabled"
         yield bridge, trajectory, watcher, stranger
     finally:
-        executor.shutdown(timeout_sec=2.0)
+        spin.stop()
         watcher.loop.stop()
         for node in (stranger, watcher, trajectory, bridge):
             executor.remove_node(node)
         bridge.close()
         for node in (stranger, watcher, trajectory, bridge):
             node.destroy_node()
-        thread.join(timeout=2.0)
 
 
 def recorded_bag(path, start, amplitude=0.3):
