@@ -160,7 +160,7 @@ def lose_master(drive, producer: int, at: float, now: float, send: Callable[[int
 
 def run_reaction(drive, now: float) -> None:
     """The reaction's ramp on the drive's clock up to `now` (or to rest, and the state after it)."""
-    from .sim_drive import INTERNAL_RATE_HZ  # (sim_drive imports this module)
+    from .sim_drive_loop import INTERNAL_RATE_HZ  # (sim_drive_loop imports this module)
 
     period, step = drive.interpolation_period, 1.0 / INTERNAL_RATE_HZ
     if drive.physics_time is None:

@@ -11,7 +11,8 @@ from typing import Iterable, Sequence
 import can
 import canopen
 
-from .sim_drive import HEARTBEAT_WAKE, INTERNAL_RATE_HZ, NMT_BOOTUP, SYNC_COB_ID, MotorModel, SimulatedDrive
+from .sim_drive import HEARTBEAT_WAKE, NMT_BOOTUP, SYNC_COB_ID, MotorModel, SimulatedDrive
+from .sim_drive_loop import INTERNAL_RATE_HZ
 from .units import JointScaling
 from .virtual_bus import FastVirtualBus, _InlineReceiver
 
