@@ -48,8 +48,6 @@ PROBE_PRIORITY = 80  # as the SYNC thread runs in stream()
 # s before its start that each piece of a bus-process stream is submitted (the trajectory node: the
 # timing.start_delay a piece gets, 150 ms, and a piece a cycle of 0.28 s: about the same)
 PIECE_AHEAD = 0.3
-# Where the floor twin's deadlines fall, in periods after the SYNC loop's deadlines (FloorTwin).
-TWIN_PHASE = 0.0
 
 # argv: seconds, priority, window, sleep. Prints: longest gap (s), gaps > 1 ms, s spun, 1 if FIFO.
 _PROBE_C = r"""
@@ -191,7 +189,7 @@ class FloorTwin:
     together: the same stalls, to the millisecond). There it runs one priority above the SYNC thread, so
     it never waits behind the bus process's own work (at the same priority it queues behind any SYNC
     tick still running at its deadline; under load 15 it then missed 580 periods to the stream's 162);
-    and on the SYNC loop's own deadlines (grid: their origin, DriveMaster.sync_deadlines; TWIN_PHASE 0),
+    and on the SYNC loop's own deadlines (grid: their origin, DriveMaster.sync_deadlines),
     over the stream's own window (bus_process_stream). The host's stalls here (1-3 ms, some longer) cost
     a period or not depending on where the deadlines fall: half a period out of phase (as it ran until
     2026-12-24 23:40; then on a SYNC's send stamp, 0.1-0.2 ms after its deadline) the twin and the
@@ -532,8 +530,7 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         floor = None
         if twin:
             origin, _ = bus.sync_deadlines
-            floor = FloorTwin(period, window, PROBE_PRIORITY + 1, cpu=params["realtime_cpu"],
-                              grid=origin + TWIN_PHASE * period)
+            floor = FloorTwin(period, window, PROBE_PRIORITY + 1, cpu=params["realtime_cpu"], grid=origin)
         start = bus.stats
         bus.sims.backlog()  # (from now on)
         twin_ends = time.monotonic() + window
@@ -545,8 +542,6 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         stopped, resumed = stop_this_process(stall)
         after = bus.stats
         time.sleep(max(0.0, seconds / 2 - (resumed - stopped)))
-        # Whatever this process asks for costs the bus process time (a percentile over a minute of
-        # ticks, a minute of arm samples): only once the stream has played out.
         # The stream's count ends with the twin's (read as it exits: the same window), then the stream
         # plays out for the arms.
         time.sleep(max(0.0, twin_ends - 0.05 - time.monotonic()))
@@ -560,6 +555,8 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         if feeder.refused:
             raise RuntimeError("trajectory pieces refused or late: " + "; ".join(feeder.refused[:3]))
         floor_result = floor.result() if floor is not None else None
+        # Whatever this process asks for costs the bus process time (a percentile over a minute of
+        # ticks, a minute of arm samples): only once the stream has played out.
         lateness_p99 = bus.lateness_percentile(99, last=end.ticks - start.ticks)
         lateness_p50 = bus.lateness_percentile(50, last=end.ticks - start.ticks)
         samples = bus.sims.arm_samples()

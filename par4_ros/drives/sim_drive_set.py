@@ -75,8 +75,10 @@ class SimulatedDriveSet:
         self.bad_frames = 0
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._heartbeat_loop, name="sim-drives-hb", daemon=True)]
-        if not inline:
-            self._threads.append(threading.Thread(target=self._receive_loop, name="sim-drives-rx", daemon=True))
+        self._receiver = None if inline else threading.Thread(target=self._receive_loop, name="sim-drives-rx",
+                                                              daemon=True)
+        if self._receiver is not None:
+            self._threads.append(self._receiver)
 
     @classmethod
     def from_parameters(cls, params: dict, scaling: JointScaling, motors: Sequence[MotorModel],
@@ -94,9 +96,11 @@ class SimulatedDriveSet:
             except can.CanError:
                 pass  # a drive cannot do anything about its bus; the master sees the silence
 
-    def _answering(self, wall_stamp: float):
-        """send() for the answers to a SYNC handled late by the drives' thread: stamped ANSWER_DELAY
-        after the SYNC went on the bus (never in the future)."""
+    def _sender(self, wall_stamp: float, sent: float | None):
+        """send() for the answers to a frame: inline (sent None) send itself; handled late by the drives'
+        thread, stamped ANSWER_DELAY after the frame went on the bus (never in the future)."""
+        if sent is None:
+            return self.send
         answer_stamp = wall_stamp + ANSWER_DELAY
 
         def send(cob_id: int, data: bytes) -> None:
@@ -229,7 +233,7 @@ class SimulatedDriveSet:
         False if that took longer than `timeout` s. For tests that look at a drive after sending."""
         if self.inline:
             return True
-        if not any(thread.name == "sim-drives-rx" and thread.is_alive() for thread in self._threads):
+        if not self._receiver.is_alive():
             return False
         done = threading.Event()
         self._deferred.put((done,))
@@ -263,8 +267,9 @@ class SimulatedDriveSet:
         that (the drives' own thread), None if now (inline)."""
         # Off inline, what the drives send in answer carries the instant they would have sent it (not
         # later than frames answering what came after it: the master's receive horizon is in order).
-        send = self.send if sent is None else self._answering(timestamp)
+        # Built for the frames that are answered only (not for each RPDO).
         if cob_id == SYNC_COB_ID:
+            send = self._sender(timestamp, sent)
             now = time.monotonic() if sent is None else sent
             for drive in self.drives.values():
                 with drive.lock:
@@ -286,7 +291,7 @@ class SimulatedDriveSet:
             for drive in self.drives.values():
                 if target in (0, drive.node_id):
                     with drive.lock:
-                        drive.on_nmt(command, send)
+                        drive.on_nmt(command, self._sender(timestamp, sent))
             return
         node_id = cob_id & 0x7F
         if cob_id - node_id == 0x600 and node_id in self.drives:
@@ -307,7 +312,7 @@ class SimulatedDriveSet:
             now = time.monotonic() if sent is None else sent
             for drive in self.drives.values():
                 with drive.lock:
-                    drive.on_heartbeat(node_id, now, send)
+                    drive.on_heartbeat(node_id, now, self._sender(timestamp, sent))
             return
         self.ignored_frames += 1
 
