@@ -215,7 +215,9 @@ def test_planned_path_and_scene_layers(setup):
     on = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=True)
     small = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=7)
     assert all(r.successful for r in set_parameters(("workspace_resolution", small), ("workspace_layer", on)))
-    assert _until(lambda: len(scenes) > count, timeout=20.0)
+    # (a scene already on its way before the parameters took effect may come first: wait for one with the layer)
+    assert _until(lambda: any(m.ns == "workspace" and m.type == Marker.CUBE_LIST
+                              for m in scenes[-1].markers) if len(scenes) > count else False, timeout=20.0)
     layers = {m.ns: m for m in scenes[-1].markers}
     assert layers["workspace"].type == Marker.CUBE_LIST and len(layers["workspace"].points) > 10
     assert len(layers["planned_path"].points) == 50  # the other layers stay in the scene
