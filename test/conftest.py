@@ -58,15 +58,15 @@ def executor(ros):
 
     from rclpy.executors import MultiThreadedExecutor
 
-    from background_spin import BackgroundSpin
-
     executor = MultiThreadedExecutor(num_threads=4)
-    spin = BackgroundSpin(executor)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
     yield executor
-    spin.stop()
+    executor.shutdown(timeout_sec=2.0)
     for node in list(executor.get_nodes()):
         executor.remove_node(node)
         node.destroy_node()
+    thread.join(timeout=2.0)
 
 
 

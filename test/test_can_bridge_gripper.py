@@ -8,7 +8,6 @@ import time
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from background_spin import BackgroundSpin
 from drives_fixtures import wait_until
 from helpers import wait_for
 from rclpy.executors import SingleThreadedExecutor
@@ -43,7 +42,8 @@ class Source:
         self.clients = {name: self.node.create_client(Trigger, name) for name in ("enable", "halt")}
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
-        self._spinner = BackgroundSpin(self.executor)
+        self._spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spinner.start()
 
     def _keep(self, into, msg):
         with self.lock:
@@ -81,7 +81,8 @@ class Source:
         return {}
 
     def shutdown(self):
-        self._spinner.stop()
+        self.executor.shutdown(timeout_sec=2.0)
+        self._spinner.join(timeout=2.0)
         self.node.destroy_node()
 
 

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from background_spin import BackgroundSpin
 from drives_fixtures import quintic_move, wait_until
 from helpers import wait_for
 from rclpy.executors import SingleThreadedExecutor
@@ -43,10 +42,12 @@ class Client:
         # take in time here (its subscriptions overflowed and dropped samples).
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
-        self._spinner = BackgroundSpin(self.executor)
+        self._spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spinner.start()
 
     def shutdown(self):
-        self._spinner.stop()
+        self.executor.shutdown(timeout_sec=2.0)
+        self._spinner.join(timeout=2.0)
 
     def _joint_state(self, msg):
         with self.lock:

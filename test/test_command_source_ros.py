@@ -10,7 +10,6 @@ import time
 import numpy as np
 import pytest
 
-from background_spin import BackgroundSpin
 from helpers import direct_group, wait_for
 
 rclpy = pytest.importorskip("rclpy")
@@ -149,7 +148,8 @@ def stack(ros):
     watcher = Watcher(NAMESPACE)
     for node in (bridge, trajectory, watcher, stranger):
         executor.add_node(node)
-    spin = BackgroundSpin(executor)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
     try:
         assert wait_until(lambda: len(watcher.positions) > 5, 10.0), "no joint_states"
         response = watcher.call("enable")
@@ -157,13 +157,14 @@ def stack(ros):
         assert wait_until(watcher.enabled, 10.0), "drives not enabled"
         yield bridge, trajectory, watcher, stranger
     finally:
-        spin.stop()
+        executor.shutdown(timeout_sec=2.0)
         watcher.loop.stop()
         for node in (stranger, watcher, trajectory, bridge):
             executor.remove_node(node)
         bridge.close()
         for node in (stranger, watcher, trajectory, bridge):
             node.destroy_node()
+        thread.join(timeout=2.0)
 
 
 def recorded_bag(path, start, amplitude=0.3):

@@ -7,7 +7,6 @@ import time
 
 import pytest
 
-from background_spin import BackgroundSpin
 from helpers import wait_for
 
 rclpy = pytest.importorskip("rclpy")
@@ -88,7 +87,8 @@ def test_a_second_source_taking_over_aborts_the_goal_with_foreign_stream(ros):
     nodes = (bridge, trajectory, operator, planner, stranger)
     for node in nodes:
         executor.add_node(node)
-    spin = BackgroundSpin(executor)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
     try:
         assert wait_until(lambda: len(operator.positions) > 5, 10.0)
         assert operator.call("enable").success
@@ -137,7 +137,7 @@ def test_a_second_source_taking_over_aborts_the_goal_with_foreign_stream(ros):
         assert operator.logged(f"run_cycles goal from /{namespace}/stranger rejected")
         assert operator.logged(f"run_cycles goal from /{namespace}/operator")
     finally:
-        spin.stop()
+        executor.shutdown(timeout_sec=2.0)
         operator.loop.stop()
         for node in nodes:
             executor.remove_node(node)
@@ -145,3 +145,4 @@ def test_a_second_source_taking_over_aborts_the_goal_with_foreign_stream(ros):
         bridge.close()
         for node in reversed(nodes):
             node.destroy_node()
+        thread.join(timeout=2.0)

@@ -9,7 +9,6 @@ import pytest
 
 etree = pytest.importorskip("lxml.etree")
 
-from background_spin import BackgroundSpin
 from par4_ros.security import (ENCLAVES, OBSERVER_ENCLAVE, OPERATOR_ENCLAVE, expand, grants,  # noqa: E402
                                load_policy, policy_path)
 
@@ -113,12 +112,14 @@ def running_nodes(ros, tmp_path_factory):
     for group in nodes.values():
         for node in group:
             executor.add_node(node)
-    spin = BackgroundSpin(executor)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
     time.sleep(1.0)  # the recorder subscribes once it has looked at the graph
     try:
         yield nodes
     finally:
-        spin.stop()  # the spin thread out of its wait set before any node goes
+        executor.shutdown(timeout_sec=2.0)
+        thread.join(timeout=5.0)  # the spin thread must be out of its wait set before any node goes
         for group in nodes.values():
             for node in group:
                 executor.remove_node(node)
