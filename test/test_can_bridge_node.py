@@ -547,8 +547,6 @@ def test_the_trajectory_thread_runs_real_time_beside_a_real_time_bus(bridge_node
     # set-up and idle with 4x4 matrices, keeps normal scheduling)
     bus = {os.sched_getparam(int(task)).sched_priority for task in os.listdir(f"/proc/{node.master.pid}/task")}
     assert 80 in bus and min(bus - {0}) > 1, bus
-    # SYNC at 80, the bus's own threads (receive, simulated drives) at 79, the requests' threads below them
-    assert {80, 79, 78} <= bus and max(bus) == 80, bus
     seen, subscription = [], node._trajectory_sub
     original = subscription.callback
     subscription.callback = lambda message, info: (seen.append(threading.get_native_id()), original(message, info))

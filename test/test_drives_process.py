@@ -389,14 +389,3 @@ def test_the_bus_process_runs_without_transparent_huge_pages(bus):
     assert fields["THP_enabled"].strip() == "0"
     assert "no transparent huge pages" in "; ".join(bus.realtime)
 
-
-def test_requests_are_served_below_the_bus_threads_and_above_the_nodes_intake():
-    """The node's requests (a trajectory's checks, a minute of lateness sorted) run one priority below the
-    bus's own threads, which at the same SCHED_FIFO priority would wait for each to end, and never at or
-    below the node's real-time intake (bus_process.trajectory_intake_priority)."""
-    from par4_ros.drives.bus_process import INTAKE_PRIORITY, other_threads_priority, request_priority
-
-    assert [request_priority(p) for p in (80, 4, 3, 2)] == [78, 2, 2, 1]
-    for priority in range(3, 99):
-        assert INTAKE_PRIORITY < request_priority(priority) < priority
-        assert request_priority(priority) <= other_threads_priority(priority)

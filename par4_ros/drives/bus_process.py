@@ -127,10 +127,6 @@ class BusServer:
 
     # -- requests ---------------------------------------------------------------------------------
     def serve(self) -> None:
-        priority = self.master.config.realtime_priority
-        if priority > 0 and os.sched_getscheduler(0) == os.SCHED_FIFO:
-            # this thread and the ones it starts serve requests: below the bus's own (request_priority)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(request_priority(priority)))
         watchdog = threading.Thread(target=self._watch_node, name="bus-node-watchdog", daemon=True)
         watchdog.start()
         threading.Thread(target=self._submit_in_order, name="bus-submit", daemon=True).start()
@@ -182,9 +178,7 @@ class BusServer:
             if name == "open":
                 if self.sims is not None:
                     self.sims.start()
-                opened = master.open()
-                bus_threads_priority(master.config.realtime_priority)
-                return opened
+                return master.open()
             return getattr(master, name)(*args, **kwargs)
         if kind == "get" and name in MASTER_ATTRIBUTES:
             with master.lock:
@@ -320,31 +314,6 @@ INTAKE_PRIORITY = 1  # SCHED_FIFO of the node's joint_trajectory thread beside a
 def other_threads_priority(priority: int) -> int:
     """SCHED_FIFO priority of the bus process's threads other than SYNC's (realtime_setup)."""
     return max(1, priority - 1)
-
-
-def request_priority(priority: int) -> int:
-    """SCHED_FIFO priority of the threads serving the node's requests: one below the bus's own threads
-    (the master's receive thread, the simulated drives'), never down to the node's intake thread's. A
-    request's work (a trajectory's checks, a minute of lateness sorted) must not hold off the
-    simulated drives' thread, which at the same priority would wait for it to end (SCHED_FIFO does
-    not share a priority's CPU by time): 1.5-2 ms for each piece checked, measured."""
-    other = other_threads_priority(priority)
-    return min(other, max(INTAKE_PRIORITY + 1, other - 1))
-
-
-def bus_threads_priority(priority: int, names=("can-master-rx", "sim-drives-rx", "sim-drives-hb")) -> None:
-    """The bus's own threads (started by a request, whose lower priority they inherit) back at
-    other_threads_priority. Where the process runs without SCHED_FIFO, nothing changes."""
-    if priority <= 0:
-        return
-    for thread in threading.enumerate():
-        if thread.name in names and thread.native_id is not None:
-            try:
-                if os.sched_getscheduler(thread.native_id) == os.SCHED_FIFO:
-                    os.sched_setscheduler(thread.native_id, os.SCHED_FIFO,
-                                          os.sched_param(other_threads_priority(priority)))
-            except OSError:
-                pass  # ended meanwhile, or not permitted: it keeps what it has
 
 
 def trajectory_intake_priority(realtime_priority: int, bus_fifo: bool) -> tuple[int, str]:
