@@ -547,6 +547,12 @@ def test_the_trajectory_thread_runs_real_time_beside_a_real_time_bus(bridge_node
     # set-up and idle with 4x4 matrices, keeps normal scheduling)
     bus = {os.sched_getparam(int(task)).sched_priority for task in os.listdir(f"/proc/{node.master.pid}/task")}
     assert 80 in bus and min(bus - {0}) > 1, bus
+    # SYNC at 80, the bus's own threads and the loop that reads requests at 79, the thread that checks
+    # trajectories below them (bus_process.submission_priority), by the bus process's own names
+    threads = node.master.request("server", "threads")
+    fifo = {name: os.sched_getparam(tid).sched_priority for name, tid in threads.items()}
+    assert fifo["can-master-sync"] == 80 and fifo["bus-submit"] == 78, fifo
+    assert fifo["MainThread"] == fifo["can-master-rx"] == 79, fifo
     seen, subscription = [], node._trajectory_sub
     original = subscription.callback
     subscription.callback = lambda message, info: (seen.append(threading.get_native_id()), original(message, info))

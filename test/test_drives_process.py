@@ -378,6 +378,85 @@ def test_after_each_collection_the_survivors_are_frozen_so_no_older_generation_b
     assert older_objects("hook") < 100
 
 
+_CHURN_LOOP = """
+import collections, gc, sys
+from par4_ros.drives import bus_process
+gc.collect()
+gc.freeze()
+gc.callbacks.append(bus_process.freeze_young_survivors)
+scanned = []
+gc.callbacks.append(lambda phase, info: phase == "start" and scanned.append(len(gc.get_objects(generation=0))))
+if sys.argv[1] == "young":
+    gc.disable()  # bus_process.young_collections: the loop collects every 10 ticks itself
+
+class Sample:  # a tracked object per tick, as the master's Measurement history keeps 1024 of them
+    def __init__(self, tick):
+        self.tick, self.values = tick, [tick, tick + 1]
+
+history = collections.deque(maxlen=1024)  # churn: each new sample frees the oldest
+trace = []  # and a record that grows slowly (as the drives' arm trace): the count moves, slowly
+for tick in range(30000):
+    history.append(Sample(tick))
+    if tick % 10 == 0:
+        trace.append([tick])
+    if sys.argv[1] == "young" and tick % 10 == 9:
+        gc.collect(0)
+print(len(scanned), max(scanned, default=0))
+"""
+
+
+def test_collected_every_few_ticks_the_young_generation_holds_only_their_survivors():
+    """bus_process.young_collections: a history that churns (each tick's sample frees the oldest) hardly
+    moves the collector's own count (allocations minus deallocations), so the young generation fills with the whole history before a
+    collection scans it (thousands of objects: 1-2.4 ms with the interpreter lock held, measured in the
+    bus process at 1 kHz). Collected by the loop itself every 10 ticks, each collection finds those
+    ticks' survivors (counted objects, not time)."""
+    import subprocess
+    import sys
+
+    def collections_and_largest(mode: str) -> tuple[int, int]:
+        done = subprocess.run([sys.executable, "-c", _CHURN_LOOP, mode], capture_output=True, text=True,
+                              timeout=60)
+        assert done.returncode == 0, done.stderr
+        count, largest = done.stdout.split()[-2:]
+        return int(count), int(largest)
+
+    count, largest = collections_and_largest("automatic")
+    assert largest > 1000, (count, largest)  # the premise: the whole history young at a collection
+    count, largest = collections_and_largest("young")
+    assert count >= 2900 and largest < 100, (count, largest)
+
+
+def test_the_sync_thread_collects_the_young_generation_right_after_its_ticks():
+    """The bus process turns automatic collection off and has the SYNC thread collect every
+    young_collection_every ticks, after a tick's work (streaming.py): the collections come from that
+    thread, about one per so many ticks, and none from any other."""
+    import gc
+    import threading
+
+    from drives_fixtures import bridge
+    from par4_ros.drives import bus_process
+
+    seen = []
+    record = lambda phase, info: phase == "start" and seen.append(threading.current_thread().name)  # noqa: E731
+    enabled = gc.isenabled()
+    with bridge(sync_period=0.002) as (master, _):
+        ticks = master.stats.ticks
+        gc.callbacks.append(record)
+        try:
+            bus_process.young_collections(master, spacing=0.01)  # every 5 ticks
+            assert not gc.isenabled() and master.young_collection_every == 5
+            time.sleep(0.3)
+            ticks = master.stats.ticks - ticks
+        finally:
+            gc.callbacks.remove(record)
+            master.young_collection_every = 0
+            if enabled:
+                gc.enable()
+    assert set(seen) == {"can-master-sync"}, set(seen)
+    assert ticks // 5 - 3 <= len(seen) <= ticks // 5 + 3, (len(seen), ticks)
+
+
 def test_the_bus_process_runs_without_transparent_huge_pages(bus):
     """numpy asks for huge pages for arrays of 4 MB and more; in the bus process a fault in one compacts
     memory with the interpreter lock held (bus_process.no_huge_pages): the kernel says THP_enabled 0
@@ -389,3 +468,15 @@ def test_the_bus_process_runs_without_transparent_huge_pages(bus):
     assert fields["THP_enabled"].strip() == "0"
     assert "no transparent huge pages" in "; ".join(bus.realtime)
 
+
+
+def test_trajectories_are_checked_below_the_bus_threads_and_above_the_nodes_intake():
+    """The thread that checks the node's trajectories runs one priority below the bus's own threads,
+    which at the same SCHED_FIFO priority would wait for each check to end, and never at or below the
+    node's real-time intake (bus_process.trajectory_intake_priority)."""
+    from par4_ros.drives.bus_process import INTAKE_PRIORITY, other_threads_priority, submission_priority
+
+    assert [submission_priority(p) for p in (80, 4, 3, 2)] == [78, 2, 2, 1]
+    for priority in range(3, 99):
+        assert INTAKE_PRIORITY < submission_priority(priority) < priority
+        assert submission_priority(priority) <= other_threads_priority(priority)

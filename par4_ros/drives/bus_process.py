@@ -6,7 +6,8 @@ message conversion and whatever else the node's process runs; a slow callback, a
 of the node's objects or a stopped node process then holds the bus. Here nothing but the bus runs:
 - gc: everything built at start-up is frozen (gc.freeze), and so is whatever survives a young
   collection from then on (freeze_young_survivors), so collections only ever look at the young
-  objects of the loop, never at the whole heap nor at the loop's histories;
+  objects of the loop, never at the whole heap nor at the loop's histories; and the collector never
+  runs on its own: the SYNC thread collects every few ticks, right after one (young_collections);
 - memory locked (mlockall) and the SYNC thread SCHED_FIFO (`realtime_priority`) where the system
   permits it; where not, one line on stderr says so and the bus runs without;
 - SIGINT is ignored (Ctrl-C in a terminal reaches the whole process group): the node closes the bus
@@ -50,6 +51,7 @@ SLOW = frozenset({"open", "boot", "enable", "reset_fault", "home", "calibrate"})
 WATCHDOG_PERIOD = 0.05  # s between looks at the node's silence
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+YOUNG_COLLECTION_SPACING = 0.01  # s between the SYNC thread's collections (young_collections)
 
 
 def lock_memory() -> str:
@@ -77,6 +79,22 @@ def freeze_young_survivors(phase: str, info: dict) -> None:
     found by the next young collection unless one runs at that very moment)."""
     if phase == "stop":
         gc.freeze()
+
+
+def young_collections(master, spacing: Optional[float] = None) -> None:
+    """No automatic collection in this process: the SYNC thread collects the young generation itself,
+    right after a tick's work, every `spacing` s (YOUNG_COLLECTION_SPACING).
+
+    The collector's own trigger counts allocations minus deallocations, and the loop's histories churn
+    (each tick's Measurement, SYNC stamp and frames replace the oldest, about 3800 objects alive and
+    young at 1 kHz): the count hardly moves, the young generation fills with them, and the collection
+    that finally comes, every 1.5-2.5 s in whichever thread allocates, scanned them all: 1-2.4 ms with
+    the interpreter lock held (perf at 20 kHz: gc_collect_main, visit_decref in the SYNC thread and the
+    simulated drives' in the stream's stalls), a missed period at 1 kHz. Collected every few ticks, the
+    young generation holds a few ticks' survivors (frozen after it, freeze_young_survivors)."""
+    gc.disable()
+    every = round((YOUNG_COLLECTION_SPACING if spacing is None else spacing) / master.config.sync_period)
+    master.young_collection_every = max(1, every)
 
 
 def no_huge_pages() -> str:
@@ -139,11 +157,12 @@ class BusServer:
             identifier, kind, name = request[0], request[1], request[2]
             if name in SLOW:
                 threading.Thread(target=self._answer, args=(request,), name=f"bus-{name}", daemon=True).start()
-            elif name in ("submit_trajectory", "submit") and self.master.trajectory_torque_model:
-                # Off this loop (the torque model takes a while per point), but one after the other in the
-                # order they came: each trajectory replaces what would start at or after its own start, so
-                # a stream's next piece checked before the one it follows would be dropped by it, and the
-                # piece after that refused (it starts elsewhere than the hole): a quick stop.
+            elif name in ("submit_trajectory", "submit"):
+                # Off this loop (a trajectory's checks take 1.5-2 ms a piece, the torque model longer per
+                # point), in a thread below the bus's own (submission_priority), but one after the other in
+                # the order they came: each trajectory replaces what would start at or after its own start,
+                # so a stream's next piece checked before the one it follows would be dropped by it, and
+                # the piece after that refused (it starts elsewhere than the hole): a quick stop.
                 self._submissions.put(request)
             else:
                 self._answer(request)
@@ -152,6 +171,9 @@ class BusServer:
         self.close()
 
     def _submit_in_order(self) -> None:
+        priority = self.master.config.realtime_priority
+        if priority > 0 and os.sched_getscheduler(0) == os.SCHED_FIFO:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(submission_priority(priority)))
         while True:
             request = self._submissions.get()
             if request is None:
@@ -200,6 +222,14 @@ class BusServer:
                 return time.monotonic()
             if name == "stats":
                 return self.stats()
+            if name == "threads":
+                # Which thread is which (for chrt, taskset, perf and the like): name -> native id
+                return {thread.name: thread.native_id for thread in threading.enumerate()}
+            if name == "stall_spans":
+                # The SYNC loop's last stalls (deadline, when it woke) on the master clock: to line them up
+                # with a scheduler trace or a log
+                with master.lock:
+                    return list(master._stall_spans)
             if name == "submit":
                 # One round trip for the node: whether a stream was playing when the trajectory arrived
                 # (a refused replacement of it quick-stops, the node decides), and the submission.
@@ -316,6 +346,19 @@ def other_threads_priority(priority: int) -> int:
     return max(1, priority - 1)
 
 
+def submission_priority(priority: int) -> int:
+    """SCHED_FIFO priority of the thread that checks the node's trajectories: one below the bus's other
+    threads (the master's receive thread, the simulated drives'), never down to the node's intake thread's.
+    A trajectory's checks (1.5-2 ms a piece, measured) must not hold off the simulated drives' thread:
+    at the same priority SCHED_FIFO does not share a CPU by time, and each time the drives' thread
+    wakes for a frame it waited for the interpreter lock behind them (up to 7-11 ms behind in a 30 s
+    stream at 1 kHz). Only this thread: the loop that reads requests (and answers the node's state
+    requests, joint_states among them) stays at the bus's priority; below it, two stacks on one loaded
+    CPU served joint_states late."""
+    other = other_threads_priority(priority)
+    return min(other, max(INTAKE_PRIORITY + 1, other - 1))
+
+
 def trajectory_intake_priority(realtime_priority: int, bus_fifo: bool) -> tuple[int, str]:
     """(SCHED_FIFO priority of the node's joint_trajectory thread or 0, why 0 where real time was asked for).
 
@@ -403,6 +446,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     gc.collect()
     gc.freeze()
     gc.callbacks.append(freeze_young_survivors)
+    young_collections(server.master)
     connection.send((0, True, {"pid": os.getpid(), "note": server.note, "realtime": notes, "fifo": fifo,
                      "joint_names": tuple(server.master.joint_names)}))
     server.serve()

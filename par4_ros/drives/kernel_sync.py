@@ -28,6 +28,7 @@ How the master works with it:
 """
 from __future__ import annotations
 
+import gc
 import os
 import sys
 import threading
@@ -142,7 +143,7 @@ class KernelSyncMixin:
         except Exception as error:
             self.fault(f"periodic SYNC could not start: {error!r}")
             return
-        silent_since, lost = self.clock(), False
+        silent_since, lost, collections_due = self.clock(), False, 0
         try:
             while not stop.is_set():
                 arrived.wait(period)  # woken by each SYNC; the timeout watches for SYNCs that stop coming
@@ -174,5 +175,9 @@ class KernelSyncMixin:
                     self._after_sync(stamp, stamp + 2 * period, stamp)
                 except Exception as error:  # never let the loop die: stop the drives instead
                     self.fault(f"internal error in the refill loop: {error!r}")
+                collections_due += 1
+                if collections_due >= self.young_collection_every > 0:  # (streaming.py)
+                    collections_due = 0
+                    gc.collect(0)
         finally:
             self._stop_periodic_sync()

@@ -5,6 +5,7 @@ A mixin of DriveMaster (par4_ros.drives.master), which owns the state it uses.
 """
 from __future__ import annotations
 
+import gc
 import math
 import os
 import struct
@@ -32,6 +33,11 @@ OUTPUTS_FORMAT = struct.Struct("<I")  # RPDO2 of the gripper's drive: 0x60FE:01 
 
 class StreamingMixin:
     """DriveMaster's SYNC loop and trajectory playback."""
+
+    # SYNC ticks between two collections of the young generation by the SYNC thread, right after its
+    # tick's work (0: none, the collector runs on its own). The bus process sets it and turns automatic
+    # collection off (bus_process.YOUNG_COLLECTION_SPACING).
+    young_collection_every = 0
 
     def submit_trajectory(self, times, positions, velocities=None, accelerations=None,
                           start_time: Optional[float] = None, received_time: Optional[float] = None,
@@ -201,7 +207,7 @@ class StreamingMixin:
         clock, stop = self.clock, self._sync_stop
         start = clock()
         self.sync_deadlines = (start, period)  # this loop's deadlines: start + k * period
-        k = 1
+        k, collections_due = 1, 0
         while not stop.is_set():
             deadline = start + k * period
             remaining = deadline - clock()
@@ -237,6 +243,10 @@ class StreamingMixin:
             except Exception as error:  # never let the loop die: stop the drives instead
                 self.fault(f"internal error in the SYNC loop: {error!r}")
             k += 1
+            collections_due += 1
+            if collections_due == self.young_collection_every:
+                collections_due = 0
+                gc.collect(0)
 
     def _missed(self, skipped: int, deadline: float) -> bool:
         """What `skipped` missed SYNC periods from `deadline` on do to the stream (caller holds the lock).
