@@ -480,3 +480,27 @@ def test_trajectories_are_checked_below_the_bus_threads_and_above_the_nodes_inta
     for priority in range(3, 99):
         assert INTAKE_PRIORITY < submission_priority(priority) < priority
         assert submission_priority(priority) <= other_threads_priority(priority)
+
+
+def test_the_bus_process_says_which_thread_is_which_and_where_its_sync_stalled(bus):
+    """threads(): every name is one of the bus process's own tasks, the SYNC thread among them;
+    stall_spans(): a stop of the bus process itself (SIGSTOP, 60 ms) is a stall whose span lies on this
+    machine's monotonic clock, inside the stop (a loaded machine may add stalls of its own)."""
+    threads = bus.threads()
+    tasks = {int(task) for task in os.listdir(f"/proc/{bus.pid}/task")}
+    assert {"MainThread", "can-master-sync", "can-master-rx", "bus-submit"} <= set(threads), threads
+    assert set(threads.values()) <= tasks
+    with open(f"/proc/{bus.pid}/task/{threads['can-master-sync']}/stat", encoding="ascii") as stat:
+        assert stat.read().split()[0] == str(threads["can-master-sync"])
+    before = {tuple(span) for span in bus.stall_spans()}
+    stopped = time.monotonic()
+    os.kill(bus.pid, signal.SIGSTOP)
+    try:
+        time.sleep(0.06)
+    finally:
+        resumed = time.monotonic()  # (before SIGCONT: the SYNC thread wakes after it)
+        os.kill(bus.pid, signal.SIGCONT)
+    assert wait_until(lambda: any(end - start >= 0.05 for start, end in bus.stall_spans()), 5.0)
+    new = [span for span in map(tuple, bus.stall_spans()) if span not in before and span[1] - span[0] >= 0.05]
+    (start, end), = new
+    assert stopped - bus.config.sync_period <= start < end and resumed <= end < resumed + 1.0, (stopped, resumed, new)

@@ -294,6 +294,15 @@ class BusClient:
     def stats(self):
         return self.request("server", "stats")
 
+    def threads(self) -> dict[str, int]:
+        """The bus process's threads: name -> native id (for chrt, taskset, perf record --tid ...)."""
+        return self.request("server", "threads")
+
+    def stall_spans(self) -> list[tuple[float, float]]:
+        """The SYNC loop's last stalls (up to 256) as (deadline missed, when it woke), monotonic clock: to
+        line them up with a scheduler trace or a log of your own."""
+        return self.request("server", "stall_spans")
+
     def __getattr__(self, name):
         # measurement, mode, faults, commanded, fault_log, ...: read in the bus process
         if name.startswith("_"):
