@@ -86,6 +86,10 @@ def load_symptom(out: pathlib.Path, output: str) -> str:
     if summary and int(summary.group(2)) > 0.01 * int(summary.group(1)):
         return f"its bridge missed {summary.group(2)} of {summary.group(1)} SYNC periods"
     late = [int(ms) for ms in re.findall(r"late: started now, (\d+) ms after its start time", text)]
+    # one that came so late that it had ended already (refused, TIMED_OUT; the next one then starts
+    # elsewhere than the robot stands)
+    late += [round(float(s) * 1e3) for s in re.findall(r"rejected \(TIMED_OUT\): trajectory ended [0-9.]+ s before "
+                                                       r"it arrived \(its start ([0-9.]+) s ago", text)]
     if late and max(late) > 250:
         return f"a trajectory reached its bridge {max(late)} ms after its start time (the nodes fell behind)"
     gap = re.search(r"joint_states missing for ([0-9.]+) s", output)
