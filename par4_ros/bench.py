@@ -16,7 +16,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--output", default="bench.json", help="where to write the figures as JSON")
     parser.add_argument("--only", action="append", default=[], help="run only these modules (repeatable)")
     args = parser.parse_args(argv)
-    names = sorted(info.name for info in pkgutil.iter_modules(benchmarks.__path__))
+    # every module of par4_ros.benchmarks is a benchmark with run(), but for its helpers (_name.py)
+    names = sorted(info.name for info in pkgutil.iter_modules(benchmarks.__path__) if not info.name.startswith("_"))
     if args.only:
         names = [name for name in names if name in args.only]
     figures, failed = {}, []

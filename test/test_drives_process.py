@@ -483,13 +483,14 @@ def test_trajectories_are_checked_below_the_bus_threads_and_above_the_nodes_inta
 
 
 def test_the_bus_process_says_which_thread_is_which_and_where_its_sync_stalled(bus):
-    """threads(): every name is one of the bus process's own tasks, the SYNC thread among them;
+    """threads(): the bus process's own threads by name, each one of its tasks;
     stall_spans(): a stop of the bus process itself (SIGSTOP, 60 ms) is a stall whose span lies on this
     machine's monotonic clock, inside the stop (a loaded machine may add stalls of its own)."""
     threads = bus.threads()
     tasks = {int(task) for task in os.listdir(f"/proc/{bus.pid}/task")}
-    assert {"MainThread", "can-master-sync", "can-master-rx", "bus-submit"} <= set(threads), threads
-    assert set(threads.values()) <= tasks
+    lasting = ("MainThread", "can-master-sync", "can-master-rx", "bus-submit")  # (a request's thread may end)
+    assert set(lasting) <= set(threads), threads
+    assert {threads[name] for name in lasting} <= tasks, (threads, tasks)
     with open(f"/proc/{bus.pid}/task/{threads['can-master-sync']}/stat", encoding="ascii") as stat:
         assert stat.read().split()[0] == str(threads["can-master-sync"])
     before = {tuple(span) for span in bus.stall_spans()}
