@@ -505,3 +505,108 @@ def test_the_bus_process_says_which_thread_is_which_and_where_its_sync_stalled(b
     new = [span for span in map(tuple, bus.stall_spans()) if span not in before and span[1] - span[0] >= 0.05]
     (start, end), = new
     assert stopped - bus.config.sync_period <= start < end and resumed <= end < resumed + 1.0, (stopped, resumed, new)
+
+
+def test_a_trajectory_sent_before_a_halt_is_never_played_after_it():
+    """The bus process checks trajectories in a queue of their own and serves a halt at once: a trajectory
+    still in that queue when the node halts (and enables again) is refused, not played after the halt.
+    The bus server runs here in a thread; its master's checks wait until the halt and the enable have
+    both been answered, which is the order a loaded bus process can take them in."""
+    import multiprocessing
+    import threading
+
+    from par4_ros.drives.bus_process import BusServer
+
+    ours, theirs = multiprocessing.Pipe()
+    server = BusServer(theirs, {"params": bridge_parameters()})
+    checks_may_go = threading.Event()
+    check = server.master.submit_trajectory
+
+    def held_check(*args, **kwargs):
+        assert checks_may_go.wait(10.0)
+        return check(*args, **kwargs)
+
+    server.master.submit_trajectory = held_check
+    serving = threading.Thread(target=server.serve, daemon=True)
+    serving.start()
+    numbers = iter(range(1, 1000))
+    answers = {}
+
+    def ask(name, *args, wait=True, **kwargs):
+        number = next(numbers)
+        ours.send((number, "master", name, args, kwargs))
+        while wait and number not in answers:
+            assert ours.poll(10.0), f"no answer to {name}"
+            identifier, ok, value = ours.recv()
+            answers[identifier] = (ok, value)
+        return number
+
+    def answer(number):
+        return answers[number][1]
+
+    try:
+        ask("open")
+        ask("boot")
+        assert answer(ask("enable"))[0], answers
+        q0 = server.master.commanded.copy()
+        move = quintic_move(q0, [0.2, -0.1, 0.1, -0.2], 0.5)
+        sent = ask("submit_trajectory", *move, start_time=time.monotonic() + 0.2, wait=False)
+        assert answer(ask("halt"))[0]
+        assert answer(ask("enable"))[0], answers  # enabled again before the trajectory's checks ran
+        checks_may_go.set()
+        while sent not in answers:
+            assert ours.poll(10.0)
+            identifier, ok, value = ours.recv()
+            answers[identifier] = (ok, value)
+        ok, (code, message) = answers[sent]
+        assert ok and code == Code.DRIVE_FAULT and "halt" in message, answers[sent]
+        assert not server.master.player.busy
+        # ... and one sent after the halt plays
+        assert answer(ask("submit_trajectory", *move))[0] == Code.SUCCESS
+    finally:
+        checks_may_go.set()
+        ours.send((None, "server", "close", (), {}))
+        serving.join(timeout=5.0)
+        server.close()
+
+
+def test_without_a_sync_thread_the_bus_process_still_collects_its_young_generation():
+    """No automatic collection in the bus process: the SYNC thread collects. Before the bus is opened (or
+    while drives reboot, or a kernel SYNC is lost) there is none, and the watchdog thread collects
+    instead, about once per bus_process.IDLE_COLLECTION: reference cycles made then are freed, not kept
+    for as long as that lasts."""
+    import gc
+    import multiprocessing
+    import threading
+    import weakref
+
+    from par4_ros.drives import bus_process
+
+    class Cyclic:
+        pass
+
+    ours, theirs = multiprocessing.Pipe()
+    server = bus_process.BusServer(theirs, {"params": bridge_parameters()})
+    enabled = gc.isenabled()
+    serving = threading.Thread(target=server.serve, daemon=True)
+    seen = []
+    record = lambda phase, info: phase == "start" and seen.append(threading.current_thread().name)  # noqa: E731
+    try:
+        bus_process.young_collections(server.master)
+        gc.callbacks.append(record)
+        serving.start()
+        cycle = Cyclic()
+        cycle.itself = cycle
+        gone = weakref.ref(cycle)
+        del cycle
+        assert wait_until(lambda: gone() is None, 3 * bus_process.IDLE_COLLECTION, step=0.05)
+        assert not gc.isenabled() and "bus-node-watchdog" in seen, seen  # (the bus was never opened)
+    finally:
+        if record in gc.callbacks:
+            gc.callbacks.remove(record)
+        server.master.young_collection_every = 0
+        if enabled:
+            gc.enable()
+        ours.send((None, "server", "close", (), {}))
+        serving.join(timeout=5.0)
+        server.close()

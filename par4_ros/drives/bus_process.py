@@ -52,6 +52,7 @@ WATCHDOG_PERIOD = 0.05  # s between looks at the node's silence
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 YOUNG_COLLECTION_SPACING = 0.01  # s between the SYNC thread's collections (young_collections)
+IDLE_COLLECTION = 1.0  # s without one of them before the watchdog thread collects instead
 
 
 def lock_memory() -> str:
@@ -163,7 +164,11 @@ class BusServer:
                 # the order they came: each trajectory replaces what would start at or after its own start,
                 # so a stream's next piece checked before the one it follows would be dropped by it, and
                 # the piece after that refused (it starts elsewhere than the hole): a quick stop.
-                self._submissions.put(request)
+                # A halt or disable sent after it is served at once on this loop: the trajectory carries
+                # the stop count of its arrival and is refused if one came meanwhile.
+                identifier, kind, name, args, kwargs = request
+                self._submissions.put((identifier, kind, name, args,
+                                       {**kwargs, "stop_count": self.master.stop_count}))
             else:
                 self._answer(request)
             if kind == "server" and name == "close":
@@ -289,6 +294,7 @@ class BusServer:
     def _watch_node(self) -> None:
         """Quick stop once the node has been silent for node_timeout with no trajectory left to play."""
         while not self._closed.wait(WATCHDOG_PERIOD):
+            self._collect_without_sync()
             if self.node_timeout <= 0:
                 continue
             if self.connection.poll(0):
@@ -314,6 +320,14 @@ class BusServer:
                 self._silence_latched = True
                 master.fault(f"ROS node silent for {silent:.1f} s (node_timeout {self.node_timeout} s): "
                              f"quick stop")
+
+    def _collect_without_sync(self) -> None:
+        """The young generation's collection when the SYNC thread has not collected for a while: before
+        open, while drives reboot, after a stop, while a kernel SYNC is lost (no automatic collection in
+        this process, young_collections; reference cycles would otherwise pile up as long as that lasts)."""
+        master = self.master
+        if master.young_collection_every > 0 and time.monotonic() - master.young_collected_at > IDLE_COLLECTION:
+            master.collect_young()
 
     def close(self) -> None:
         if self._closed.is_set():

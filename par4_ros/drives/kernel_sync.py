@@ -28,7 +28,6 @@ How the master works with it:
 """
 from __future__ import annotations
 
-import gc
 import os
 import sys
 import threading
@@ -178,6 +177,6 @@ class KernelSyncMixin:
                 collections_due += 1
                 if collections_due >= self.young_collection_every > 0:  # (streaming.py)
                     collections_due = 0
-                    gc.collect(0)
+                    self.collect_young()
         finally:
             self._stop_periodic_sync()

@@ -278,6 +278,9 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, K
             self.player.switches = self.outputs
         self.stats = LoopStats()
         self.mode = Mode.DISABLED
+        # Halts, disables and faults so far: a trajectory sent before one of them is never played after it
+        # (the bus process checks trajectories in a queue of their own, a halt is served at once)
+        self.stop_count = 0
         self.faults: list[str] = []          # latched causes (empty: no fault)
         self.events: collections.deque = collections.deque(maxlen=100)  # (time, text) for diagnostics
         self.fault_log: collections.deque = collections.deque(maxlen=100)  # (tick, monotonic time, cause)
@@ -425,6 +428,7 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, K
     def disable(self) -> tuple[bool, str]:
         with self.lock:
             self.mode = Mode.DISABLED if not self.faults else Mode.QUICK_STOP
+            self.stop_count += 1
             self.player.clear()
             self._event("disable requested")
         return True, "drives disabled (power stage off)"
@@ -432,6 +436,7 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, K
     def halt(self) -> tuple[bool, str]:
         with self.lock:
             self.mode = Mode.QUICK_STOP
+            self.stop_count += 1
             self.player.clear()
             self._event("halt requested: quick stop")
         return True, "quick stop commanded"

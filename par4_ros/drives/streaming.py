@@ -38,13 +38,19 @@ class StreamingMixin:
     # tick's work (0: none, the collector runs on its own). The bus process sets it and turns automatic
     # collection off (bus_process.YOUNG_COLLECTION_SPACING).
     young_collection_every = 0
+    young_collected_at = 0.0  # monotonic time of the last such collection (the bus process's watchdog)
+
+    def collect_young(self) -> None:
+        gc.collect(0)
+        self.young_collected_at = time.monotonic()
 
     def submit_trajectory(self, times, positions, velocities=None, accelerations=None,
                           start_time: Optional[float] = None, received_time: Optional[float] = None,
-                          source: str = "") -> tuple[Code, str]:
+                          source: str = "", stop_count: Optional[int] = None) -> tuple[Code, str]:
         """Check and queue a trajectory (arrays per joint in joint_0..3 order) to start at the monotonic
         start_time (None or past: now), sent by `source`. Returns (Code, message); nothing is queued
-        unless SUCCESS."""
+        unless SUCCESS. stop_count: this master's stop_count when the trajectory was sent; a halt,
+        disable or fault since then refuses it (it was sent for the motion that stop ended)."""
         now = self.clock()
         received = now if received_time is None else received_time
         stamp = start_time
@@ -89,6 +95,10 @@ class StreamingMixin:
                 if self.config.require_homing and unhomed:
                     raise TrajectoryError(Code.NOT_HOMED, f"joint(s) {', '.join(unhomed)} not homed or calibrated "
                                                           f"(require_homing): call home (or calibrate) first")
+                if stop_count is not None and stop_count != self.stop_count:
+                    # Even if the drives were enabled again meanwhile: a halt after it is the last word
+                    raise TrajectoryError(Code.DRIVE_FAULT, "a halt, disable or fault came after this trajectory "
+                                                            "was sent: not played")
                 if self.mode != Mode.ENABLED or not self._enabled_all:
                     raise TrajectoryError(Code.DRIVE_FAULT, "drives not enabled" + (
                         " (fault: " + "; ".join(self.faults) + ")" if self.faults else ""))
@@ -244,9 +254,9 @@ class StreamingMixin:
                 self.fault(f"internal error in the SYNC loop: {error!r}")
             k += 1
             collections_due += 1
-            if collections_due == self.young_collection_every:
+            if collections_due >= self.young_collection_every > 0:
                 collections_due = 0
-                gc.collect(0)
+                self.collect_young()
 
     def _missed(self, skipped: int, deadline: float) -> bool:
         """What `skipped` missed SYNC periods from `deadline` on do to the stream (caller holds the lock).
