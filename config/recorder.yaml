@@ -4,12 +4,13 @@
 # lost first messages); an empty entry means "take the type from the ROS graph once it appears".
 /**:
   ros__parameters:
-    topics: [joint_states, playback_time, joint_trajectory, reference_pose, tcp_pose, drive_states, cycle_events,
-             cycle_metrics, robot_description, robot_markers, scene_markers]
+    topics: [joint_states, playback_time, joint_trajectory, joint_trajectory_results, reference_pose, tcp_pose,
+             drive_states, cycle_events, cycle_metrics, robot_description, robot_markers, scene_markers]
     topic_types:
       - sensor_msgs/msg/JointState
       - sensor_msgs/msg/TimeReference
       - trajectory_msgs/msg/JointTrajectory
+      - par4_msgs/msg/TrajectoryResult        # joint_trajectory_results: the bridge's answer to each one
       - geometry_msgs/msg/PoseStamped
       - geometry_msgs/msg/PoseStamped
       - par4_msgs/msg/DriveState

@@ -20,6 +20,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PickEvent.msg"
   "msg/GripperCommand.msg"
   "msg/GripperState.msg"
+  "msg/TrajectoryResult.msg"
   "srv/SolveIK.srv"
   "srv/SolveFK.srv"
   "srv/SolveIKBatch.srv"

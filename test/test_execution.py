@@ -255,3 +255,61 @@ def test_silence_aborts_with_timed_out_and_a_busy_execution_refuses(settings):
     assert execution.acquire() and not execution.acquire()
     execution.release()
     assert execution.acquire()
+
+
+def test_the_bridge_answer_matches_only_this_goals_pieces_by_their_exact_stamp():
+    """RefusalWatch: a refusal counts for a piece sent (its stamp to the nanosecond) by this node; a
+    success, another sender's refusal, an unknown stamp or one a nanosecond off do not; a goal's end
+    forgets its pieces."""
+    from par4_ros.execution import RefusalWatch, sec_nanosec
+
+    watch = RefusalWatch(own="/ns/trajectory")
+    start = 1234.567890123
+    watch.sent(start)
+    sec, nanosec = sec_nanosec(start)
+    assert (sec, nanosec) == (1234, 567890123)
+    watch.answer(sec, nanosec, "/ns/trajectory", int(Code.SUCCESS), "")
+    watch.answer(sec, nanosec + 1, "/ns/trajectory", int(Code.TIMED_OUT), "not this one")
+    watch.answer(sec, nanosec, "/other/trajectory", int(Code.TIMED_OUT), "another node's")
+    assert watch.refused() is None
+    watch.answer(sec, nanosec, "/ns/trajectory", int(Code.NOT_HOMED), "joint_0 not homed")
+    watch.answer(sec, nanosec, "/ns/trajectory", int(Code.TIMED_OUT), "a second answer")
+    assert watch.refused() == (int(Code.NOT_HOMED), "joint_0 not homed", pytest.approx(start, abs=1e-9))
+    watch.stop()
+    assert watch.refused() is None
+    watch.answer(sec, nanosec, "/ns/trajectory", int(Code.NOT_HOMED), "after the goal")
+    assert watch.refused() is None
+    assert sec_nanosec(2.9999999999) == (3, 0)  # (rounded up into the next second)
+
+
+def test_a_piece_the_bridge_refuses_aborts_the_goal_at_once_with_the_bridges_reason(settings):
+    """The bridge refuses the third piece (its end before it arrived, say): the goal aborts with the
+    bridge's code and words when the answer comes, not at the end of a plan the drives no longer follow."""
+    line, execution = make_line(settings)
+    sent_at = []
+
+    def refuse(piece):
+        sent_at.append(line.t)
+        return (Code.TIMED_OUT, "trajectory ended 0.1 s before it arrived: not played") if len(sent_at) == 3 else None
+
+    line.refuse = refuse
+    t0 = line.t
+    plan, outcome, _ = run_cycles(settings, line, execution, 40)
+    assert outcome.code == Code.TIMED_OUT, outcome.message
+    assert "refused" in outcome.message and "before it arrived" in outcome.message, outcome.message
+    # ended within the settle margin of the answer (runner.STOP_SETTLE_MARGIN), long before the plan's end
+    from par4_ros.execution.runner import STOP_SETTLE_MARGIN
+    assert line.t - sent_at[2] < STOP_SETTLE_MARGIN + 0.1, (line.t, sent_at)
+    assert line.t - t0 < 0.5 * 40 * plan.duration
+    # and nothing was sent for the goal after the refusal (no stop planned from a path the drives left)
+    assert len(line.pieces) == len(sent_at) == 3
+    # the cycles played before the refused piece are reported, none of the refused one's
+    assert 0 < len(outcome.cycle_times) < 40
+
+
+def test_a_move_whose_only_piece_is_refused_fails_with_the_bridges_code(settings):
+    line, execution = make_line(settings)
+    line.refuse = lambda piece: (Code.NOT_HOMED, "joint(s) joint_2 not homed or calibrated (require_homing)")
+    outcome = execution.move_to(settings, np.array([0.1, 0.05, -0.9, 0.3]), settings.limits, True, True, 0.025,
+                                execution.tolerances(settings), line.cancel_requested)
+    assert outcome.code == Code.NOT_HOMED and "joint_2 not homed" in outcome.message, outcome.message

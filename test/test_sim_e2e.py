@@ -22,8 +22,9 @@ from par4_ros.processes import executable_path
 # scheduling stall of the machine, so a failed end-to-end run is tried again (twice at most).
 pytestmark = pytest.mark.flaky(reruns=2)
 
-TOPICS = ("joint_states", "playback_time", "joint_trajectory", "reference_pose", "tcp_pose", "drive_states",
-          "cycle_events", "cycle_metrics", "robot_description", "robot_markers", "scene_markers")
+TOPICS = ("joint_states", "playback_time", "joint_trajectory", "joint_trajectory_results", "reference_pose",
+          "tcp_pose", "drive_states", "cycle_events", "cycle_metrics", "robot_description", "robot_markers",
+          "scene_markers")
 
 
 def run_sim(out: pathlib.Path, cycles: int, namespace: str = "", extra=(), env=None, sigint_ignored=False):
@@ -106,6 +107,14 @@ def check_run(out: pathlib.Path, output: str, code: int, cycles: int, namespace:
     for name in TOPICS:
         assert topic(messages, namespace, name), f"{name} missing from the bag: {sorted(messages)}"
     check_isolation(messages, namespace)
+    # The bridge answered the trajectories it played, each by its stamp (the first one may reach the bridge
+    # before the recorder's reader of the answers matched)
+    stamp_of = lambda m: (m.message.header.stamp.sec, m.message.header.stamp.nanosec)  # noqa: E731
+    sent = {stamp_of(m) for m in topic(messages, namespace, "joint_trajectory") if m.message.points}
+    answers = [m.message for m in topic(messages, namespace, "joint_trajectory_results") if m.message.points]
+    assert all(a.error_code.val == 1 for a in answers), [a.error_code.message for a in answers]
+    answered = {(a.header.stamp.sec, a.header.stamp.nanosec) for a in answers}
+    assert answered <= sent and len(answered) >= len(sent) - 1, (sorted(answered), sorted(sent))
     events = [m.message for m in topic(messages, namespace, "cycle_events")]
     kinds = [e.event for e in events]
     assert kinds.count(1) == cycles and kinds.count(2) == cycles, kinds  # CYCLE_START, CYCLE_END

@@ -19,18 +19,24 @@ from par4_ros.nodes.can_bridge_node import CanBridgeNode  # noqa: E402
 from par4_ros.nodes.trajectory_node import TrajectoryNode  # noqa: E402
 
 
-def test_cycles_on_the_simulated_drives(executor):
-    namespace = "traj_bridge"
+def start_stack(executor, namespace, *overrides):
+    """The bridge (simulated drives), the trajectory node and a client node in `namespace`; the client's
+    run_cycles action client and enable service client, both found."""
     bridge = CanBridgeNode(namespace=namespace, parameter_overrides=[
-        Parameter("channel", value=f"traj_bridge_{time.monotonic_ns()}")])
+        Parameter("channel", value=f"{namespace}_{time.monotonic_ns()}"), *overrides])
     node = TrajectoryNode(namespace=namespace)
-    client = Node("traj_bridge_client", namespace=namespace)
+    client = Node(f"{namespace}_client", namespace=namespace)
     for n in (bridge, node, client):
         executor.add_node(n)
+    run = ActionClient(client, RunCycles, "run_cycles")
+    enable = client.create_client(Trigger, "enable")
+    assert run.wait_for_server(timeout_sec=5.0) and enable.wait_for_service(timeout_sec=5.0)
+    return bridge, node, client, run, enable
+
+
+def test_cycles_on_the_simulated_drives(executor):
+    bridge, node, client, run, enable = start_stack(executor, "traj_bridge")
     try:
-        run = ActionClient(client, RunCycles, "run_cycles")
-        enable = client.create_client(Trigger, "enable")
-        assert run.wait_for_server(timeout_sec=5.0) and enable.wait_for_service(timeout_sec=5.0)
         deadline = time.monotonic() + 5.0
         while node._states.latest is None and time.monotonic() < deadline:  # noqa: SLF001
             time.sleep(0.01)
@@ -63,3 +69,43 @@ def test_cycles_on_the_simulated_drives(executor):
         assert bridge.rejected_trajectories == 0, bridge.last_trajectory_result
     finally:
         bridge.close()
+
+
+def test_a_goal_whose_trajectory_the_bridge_refuses_aborts_with_the_bridges_reason(executor):
+    """The bridge refuses every trajectory until the joints are homed (require_homing, simulated drives
+    never homed): it answers on joint_trajectory_results with the trajectory's stamp, its sender and
+    NOT_HOMED, and the goal ends with that code and the bridge's words (it used to follow its plan
+    against drives that did not move and fail on the tracking error)."""
+    from par4_msgs.msg import TrajectoryResult
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    bridge, node, client, run, enable = start_stack(executor, "traj_refused", Parameter("require_homing", value=True))
+    answers = []
+    client.create_subscription(TrajectoryResult, "joint_trajectory_results", answers.append,
+                               QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    try:
+        response = wait_for(enable.call_async(Trigger.Request()), 10.0)
+        assert response.success, response.message
+        deadline = time.monotonic() + 5.0
+        while (node._states.latest is None or not node._drive_states) and time.monotonic() < deadline:  # noqa: SLF001
+            time.sleep(0.01)
+        time.sleep(0.3)  # drive_states catch up with the enabled state
+        handle = wait_for(run.send_goal_async(RunCycles.Goal(cycles=20)), 5.0)
+        result = wait_for(handle.get_result_async(), 30.0).result
+        assert result.code.val == ErrorCode.NOT_HOMED, result.code.message
+        assert "refused" in result.code.message and "not homed" in result.code.message, result.code.message
+        assert wait_for_answers(answers, 5.0)
+        refused = answers[0]
+        assert refused.error_code.val == ErrorCode.NOT_HOMED and refused.points > 0
+        assert refused.source == node.get_fully_qualified_name(), refused.source
+        assert refused.header.stamp.sec > 0  # the trajectory's own stamp, which the node matched
+        assert bridge.rejected_trajectories >= 1
+    finally:
+        bridge.close()
+
+
+def wait_for_answers(answers, timeout):
+    deadline = time.monotonic() + timeout
+    while not answers and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return bool(answers)

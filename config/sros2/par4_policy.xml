@@ -8,10 +8,10 @@
     kinematics   serves solve_ik, solve_fk, solve_ik_batch, solve_fk_batch, analyze_pose (its
                  companion node kinematics_services); joint_states -> tcp_pose
     trajectory   serves plan_cycle and the actions run_cycles, move_to, pick_place; joint_states,
-                 drive_states, part_detections, conveyor/<belt>/speed -> joint_trajectory,
+                 drive_states, joint_trajectory_results, part_detections, conveyor/<belt>/speed -> joint_trajectory,
                  reference_pose, cycle_events, cycle_metrics, pick_events, gripper_command
     can_bridge   serves enable, disable, halt, reset_fault, home, calibrate; joint_trajectory, gripper_command
-                 -> joint_states, drive_states, playback_time, /diagnostics
+                 -> joint_trajectory_results, joint_states, drive_states, playback_time, /diagnostics
     recorder     subscribes what config/recorder.yaml records
     visualizer   joint_states, joint_trajectory -> robot_description, robot_joint_states, robot_markers,
                  scene_markers (for RViz / Foxglove; rviz2 and robot_state_publisher are not ours)
@@ -60,6 +60,7 @@
           <topics subscribe="ALLOW">
             <topic>joint_states</topic>
             <topic>drive_states</topic>
+            <topic>joint_trajectory_results</topic>
             <!-- the pick_place job (config/conveyor.yaml): one speed topic per belt listed there -->
             <topic>part_detections</topic>
             <topic>conveyor/infeed/speed</topic>
@@ -94,6 +95,7 @@
             <topic>gripper_command</topic>
           </topics>
           <topics publish="ALLOW">
+            <topic>joint_trajectory_results</topic>
             <topic>joint_states</topic>
             <topic>drive_states</topic>
             <topic>playback_time</topic>
@@ -119,6 +121,7 @@
             <topic>joint_states</topic>
             <topic>playback_time</topic>
             <topic>joint_trajectory</topic>
+            <topic>joint_trajectory_results</topic>
             <topic>reference_pose</topic>
             <topic>tcp_pose</topic>
             <topic>drive_states</topic>
@@ -164,6 +167,7 @@
             <topic>cycle_events</topic>
             <topic>cycle_metrics</topic>
             <topic>joint_trajectory</topic>
+            <topic>joint_trajectory_results</topic>
             <topic>/diagnostics</topic>
             <topic>pick_events</topic>
             <topic>gripper_state</topic>
@@ -231,6 +235,7 @@
             <topic>cycle_events</topic>
             <topic>cycle_metrics</topic>
             <topic>joint_trajectory</topic>
+            <topic>joint_trajectory_results</topic>
             <topic>/diagnostics</topic>
             <topic>pick_events</topic>
             <topic>gripper_state</topic>

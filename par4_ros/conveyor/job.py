@@ -626,7 +626,7 @@ def run_pick_place(execution: Execution, settings: Settings, job: PickPlaceJob, 
         timeline.add(piece)
     state = {"stop": math.inf, "end": math.nan}
     planner = PlannerThread(job, execution) if planner_thread else None
-    job.send = getattr(execution.outputs, "send", None) if planner is not None else None
+    job.send = execution.send if planner is not None else None  # (stamps noted: RefusalWatch)
     job.adaptive = planner is not None  # on a simulated clock (no planner thread) planning takes no time
     if planner is not None:
         job.wake = planner.wake

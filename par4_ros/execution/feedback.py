@@ -1,6 +1,7 @@
 """What the robot reports while a goal runs: joint states (latest, and recorded while a goal runs),
-their silence, and the drives' states, following errors and the bridge's playback delay. No ROS:
-the node feeds plain values in from joint_states and drive_states."""
+their silence, the drives' states, following errors and the bridge's playback delay, and the bridge's
+answers to the trajectories sent. No ROS: the node feeds plain values in from joint_states,
+drive_states and joint_trajectory_results."""
 from __future__ import annotations
 
 import bisect
@@ -125,6 +126,61 @@ class DelayHistory:
         return np.where(k >= 0, t - delays[np.maximum(k, 0)], fallback)
 
 
+def sec_nanosec(t: float) -> tuple[int, int]:
+    """builtin_interfaces Time/Duration fields (sec, nanosec) of t seconds: what a piece's stamp says."""
+    sec = math.floor(t)
+    nanosec = int(round((t - sec) * 1e9))
+    if nanosec >= 1_000_000_000:
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    return int(sec), nanosec
+
+
+class RefusalWatch:
+    """The bridge's refusals of the pieces this node sent while a goal runs.
+
+    The bridge answers every trajectory it reads (par4_msgs/TrajectoryResult on
+    joint_trajectory_results) with the trajectory's own stamp, its sender and a code. A piece refused
+    plays nothing (a stream's replacement refused: the bridge quick-stops); without this answer the goal
+    followed its plan to the end against drives that did not move and failed there with a tolerance
+    violation, the bridge's reason only in the bridge's log. Answers are matched by stamp (exact: the
+    (sec, nanosec) the piece went out with) among the pieces sent since the last goal ended (stop()),
+    and by sender where both are known, so another node's refused trajectory with the same stamp is not
+    this goal's.
+    """
+
+    def __init__(self, own: str = ""):
+        self.own = own  # this node's fully qualified name (set by the node; "" : any sender)
+        self._lock = threading.Lock()
+        self._sent: set[tuple[int, int]] = set()
+        self._refused: tuple[int, str, float] | None = None  # (code, message, plan time of the piece)
+
+    def stop(self) -> None:
+        """The goal has ended: its pieces and their answers are forgotten."""
+        with self._lock:
+            self._sent.clear()
+            self._refused = None
+
+    def sent(self, start: float) -> None:
+        """A piece stamped with plan time `start` is on its way (called before it is published)."""
+        with self._lock:
+            self._sent.add(sec_nanosec(start))
+
+    def answer(self, sec: int, nanosec: int, source: str, code: int, message: str, success: int = 1) -> None:
+        """One TrajectoryResult (any thread): its header stamp, source and error_code."""
+        if code == success:
+            return
+        with self._lock:
+            if self._refused is not None or (int(sec), int(nanosec)) not in self._sent:
+                return
+            if source and self.own and source != self.own:
+                return
+            self._refused = (int(code), message, sec + nanosec * 1e-9)
+
+    def refused(self) -> tuple[int, str, float] | None:
+        """(code, the bridge's message, the refused piece's plan time) of the first refusal, or None."""
+        return self._refused
+
+
 class RobotFeedback:
     """Joint states and drive states as they arrive (any thread), read by the goal execution.
 
@@ -143,6 +199,7 @@ class RobotFeedback:
         self.delay_history = DelayHistory()
         # Whose trajectory the drives play (DriveState.trajectory_source); `own` is set by the node.
         self.owner = StreamOwnerWatch(own="")
+        self.refusals = RefusalWatch(own="")  # the bridge's answers to the pieces sent (joint_trajectory_results)
 
     def joint_state(self, q: np.ndarray, stamp: float, now: float, velocity: np.ndarray | None = None) -> None:
         """One measurement of the four joints (in joint_names order), stamped (0 = unknown: now), with

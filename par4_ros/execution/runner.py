@@ -324,10 +324,29 @@ class Execution:
         plan = settings.checker.check(trajectory)
         timeline.truncate(t_stop)
         stop = timeline.add(self.make_piece("stop", t_stop, trajectory, plan, settings))
-        self.outputs.send(stop)
-        stop.sent = True
+        self.send(stop)
         self.logger.info(f"stopping ({reason}): {stop.duration:.3f} s from t = {t_stop:.3f}")
         return stop
+
+    def abandon(self, timeline: Timeline, settings: Settings, now: float) -> None:
+        """The drives no longer play this timeline (the bridge refused a piece of it and quick-stopped a
+        stream that was playing): it ends at plan time `now`, holding where the plan was then, so the goal's
+        end waits for no plan the drives do not follow (finish: at most STOP_SETTLE_MARGIN). The hold is
+        never sent (marked sent: a planner thread that sends what is unsent leaves it)."""
+        X = timeline.reference(now)
+        timeline.truncate(now)
+        if X is None:
+            return
+        trajectory = CartesianTrajectory([hold(X, 0.0)], settings.limits)
+        piece = timeline.add(self.make_piece("stop", now, trajectory, settings.checker.check(trajectory), settings))
+        piece.sent = True
+
+    def send(self, piece: Piece) -> None:
+        """A piece on its way to the bridge, its stamp noted first so that the bridge's refusal of it is
+        recognised (feedback.RefusalWatch)."""
+        self.feedback.refusals.sent(piece.start)
+        self.outputs.send(piece)
+        piece.sent = True
 
     # ------------------------------------------------------------------------------ monitor
     def monitor(self, timeline: Timeline, settings: Settings, path_tolerance: float,
@@ -366,8 +385,7 @@ class Execution:
             horizon = math.inf if send_all else now + max(timing["start_delay"], playing.duration if playing else 0.0)
             for piece in timeline.pieces:
                 if not piece.sent and piece.start <= horizon:
-                    self.outputs.send(piece)
-                    piece.sent = True
+                    self.send(piece)
             t_meas, q_meas = robot.states.take()
             reported_at, reported = robot.reported_delay
             if wall - reported_at < 0.2:  # the bridge says how late it plays: exact, no estimate needed
@@ -424,6 +442,17 @@ class Execution:
             if stopping is None and cancel_requested():
                 code, message = Code.CANCELED, "canceled; stopped jerk-limited along the path"
                 stopping = self.stop(timeline, settings, "cancel requested")
+            refused = robot.refusals.refused()
+            if refused is not None:
+                # Nothing of that piece plays (and a stream it was to continue was quick-stopped by the
+                # bridge): a stop planned from the path would start where the drives are not. Abort now
+                # with the bridge's own reason.
+                bridge_code, bridge_message, at = refused
+                code = Code(bridge_code) if bridge_code in Code._value2member_map_ else Code.DRIVE_FAULT
+                message = f"the bridge refused the trajectory from t = {at:.3f}: {bridge_message}"
+                self.logger.error(message)
+                self.abandon(timeline, settings, now)
+                break
             other = robot.owner.taken_over_by()
             if other is not None:
                 # The drives play another node's trajectory (a second command source): this goal no
@@ -443,6 +472,7 @@ class Execution:
             self.sleep(period)
         estimator.stop()
         robot.owner.stop()
+        robot.refusals.stop()
         if self.closing and code == Code.SUCCESS:
             code, message = Code.CANCELED, "node shutting down"
         if timeline.delay > 0:

@@ -7,7 +7,9 @@ Optionally the first piece reaches the bridge `late_start` s late (the bridge st
 the whole stream that much later), and drive_states (playback delay, following errors) are reported
 every `drive_state_period` s, received `drive_state_lag` s after their stamp (a loaded machine), and
 joint states can reach the node `state_lag` s after their stamps (a stalled process or DDS), and
-carry the speeds `velocity(t)` gives (a servo's tail after the command has stopped).
+carry the speeds `velocity(t)` gives (a servo's tail after the command has stopped). `refuse(piece)`
+may return (code, message): the bridge then plays nothing of that piece, quick-stops a stream that was
+playing, and answers `result_lag` s later (joint_trajectory_results).
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ import math
 import numpy as np
 
 from ..codes import Code
-from .feedback import RobotFeedback
+from .feedback import RobotFeedback, sec_nanosec
 from .runner import Event, Execution
 
 
@@ -45,6 +47,9 @@ class SimulatedRobot:
         self._states: list = []        # (arrives at, stamp, measured, velocity)
         self.velocity = None           # t -> the joint speeds reported at t (rad/s); None: states without
         self.next_report = self.t
+        self.refuse = None             # piece -> (code, message) where the bridge refuses it, else None
+        self.result_lag = 0.002        # s from a piece's sending to the bridge's answer reaching the node
+        self._answers: list = []       # (arrives at, sec, nanosec, code, message)
 
     @classmethod
     def at_pose(cls, settings, pose, **kwargs) -> tuple["SimulatedRobot", Execution]:
@@ -74,6 +79,9 @@ class SimulatedRobot:
             while self._states and self._states[0][0] <= self.t + 1e-12:
                 _, stamp, measured, velocity = self._states.pop(0)
                 self.robot.joint_state(measured, stamp, self.t, velocity)
+            while self._answers and self._answers[0][0] <= self.t:
+                _, sec, nanosec, code, message = self._answers.pop(0)
+                self.robot.refusals.answer(sec, nanosec, "", int(code), message)
             while self._reports and self._reports[0][0] <= self.t:
                 _, stamp, measured, commanded, delay = self._reports.pop(0)
                 for k, name in enumerate(self.robot.joint_names):
@@ -91,6 +99,13 @@ class SimulatedRobot:
 
     # Outputs
     def send(self, piece) -> None:
+        refusal = self.refuse(piece) if self.refuse is not None else None
+        if refusal is not None:
+            self.pieces.append(piece)
+            self._answers.append((self.t + self.result_lag, *sec_nanosec(piece.start), *refusal))
+            q = self.commanded(self.t)  # (a stream playing: quick stop, where it is)
+            self.segments.append((self.t, np.array([0.0]), q[None, :]))
+            return
         if not self.pieces and self.late_start > 0:
             self.stream_delay, self.delay_from = self.late_start, piece.start + self.late_start
         start = piece.start + self.stream_delay

@@ -3,8 +3,9 @@ mode (simulated on python-can's virtual bus by default), driven by par4_ros.driv
 runs in a process of its own without ROS (par4_ros.drives.bus_process, issue 14): this node only
 talks to it (par4_ros.drives.bus_client), so nothing the node does can delay SYNC.
 
-Subscribes joint_trajectory (trajectory_msgs/JointTrajectory) and plays it on its own clock; publishes
-joint_states, playback_time (sensor_msgs/TimeReference: each joint_states' plan-clock time), drive_states
+Subscribes joint_trajectory (trajectory_msgs/JointTrajectory) and plays it on its own clock, answering
+each one it reads on joint_trajectory_results (par4_msgs/TrajectoryResult: its stamp, its sender, SUCCESS
+or why nothing of it is played); publishes joint_states, playback_time (sensor_msgs/TimeReference: each joint_states' plan-clock time), drive_states
 (par4_msgs/DriveState, one per drive), /diagnostics (one status per drive and
 one for the bus); joint_states (each a complete set of the drives' answers to one SYNC, published when
 there is a newer one) and drive_states are stamped with the measurement time, that SYNC's, on the
@@ -22,22 +23,22 @@ service is logged. halt and disable are open to everyone.
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 from typing import Any
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 from sensor_msgs.msg import JointState, TimeReference
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from par4_msgs.msg import DriveState, GripperCommand
+from par4_msgs.msg import DriveState, GripperCommand, TrajectoryResult
 
 from ..codes import Code
 from ..command_source import CallerRules, Endpoint, SourceArbiter, node_fqn, normalize_gid
@@ -46,11 +47,12 @@ from ..drives import factory
 from ..drives.bus_client import SILENCE_REPORTED, BusClient, BusProcessGone
 from ..drives.bus_process import trajectory_intake_priority
 from ..drives.gripper import GripperOutputConfig, command_error
-from ..drives.master import BootError, BridgeConfig, Mode
+from ..drives.master import BootError, BridgeConfig
 from ..drives.units import JointScaling
 from ..model import Par4Model
-from .common import (EXIT_HARDWARE_ERROR, StartupError, declare_config_parameters, declare_parameter, one_line,
-                     run_node)
+from .common import (EXIT_HARDWARE_ERROR, StartupError, declare_config_parameters, declare_parameter, error_code,
+                     one_line, run_node)
+from .bridge_diagnostics import StatusNames, bus_gone_status, bus_status, command_source_status, drive_statuses
 from .direct_loop import DirectLoop, DirectLoopGroup, direct_loop_available
 from .identity import IdentifiedService, IdentifiedSubscription, identify
 
@@ -242,6 +244,10 @@ class CanBridgeNode(Node):
         # at its SYNC), so an analysis puts every sample on the plan's clock exactly, pauses included.
         self.playback_time_pub = self.create_publisher(TimeReference, "playback_time", depth)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # One answer per trajectory read (a refused one plays nothing: its sender aborts instead of waiting
+        # for the end of a plan the drives do not follow); reliable, as the trajectories themselves.
+        self.trajectory_results_pub = self.create_publisher(
+            TrajectoryResult, "joint_trajectory_results", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         # Taken with each message's publisher GID: only the command sources move the robot.
         # One at a time, in the order they came: each replaces what would start at or after its own start, so
         # a stream's pieces handled out of order drop one another. Taken by a DirectLoop of its own (one
@@ -442,6 +448,9 @@ class CanBridgeNode(Node):
         elif text:
             self.get_logger().warning(f"joint_trajectory: {text}")
         self.last_trajectory_result = f"{Code(code).name}: {text}" if text or code != Code.SUCCESS else "SUCCESS"
+        result = TrajectoryResult(source=source, points=len(message.points), error_code=error_code(code, text))
+        result.header = message.header
+        self.trajectory_results_pub.publish(result)
 
     def _unwanted_stream(self, message: JointTrajectory, streaming: bool, code: Code, text: str) -> tuple[Code, str]:
         """The stream playing is no longer wanted when its sender's replacement is refused (a stop that
@@ -648,8 +657,8 @@ class CanBridgeNode(Node):
         array.header.stamp = self.get_clock().now().to_msg()
         # /diagnostics is global: names carry the node's fully qualified name (as diagnostic_updater
         # prefixes its node's name) and hardware ids the robot's, so two robots never read alike.
-        prefix = self.get_fully_qualified_name().lstrip("/")
-        bus_id = f"{self.master.config.interface}:{self.master.config.channel}"
+        where = StatusNames(self.get_fully_qualified_name().lstrip("/"),
+                            f"{self.master.config.interface}:{self.master.config.channel}")
         silent = self.master.silent_for()
         try:
             if silent > SILENCE_REPORTED:  # not asked again: said now, not after another request's time-out
@@ -657,66 +666,13 @@ class CanBridgeNode(Node):
                                      f"or starved; the drives stop on the loss of its heartbeat, 0x1016)")
             snapshot = self.master.snapshot(timeout=SILENCE_REPORTED)
         except BusProcessGone as error:
-            bus = DiagnosticStatus(name=f"{prefix}: bus", hardware_id=f"{prefix} {bus_id}",
-                                   level=DiagnosticStatus.ERROR, message=str(error))
-            array.status = [bus, self._command_source_status(prefix, bus_id)]
+            array.status = [bus_gone_status(where, str(error)), self._command_source_status(where)]
             self.diagnostics_pub.publish(array)
             return self._bus_gone(error)
-        faults = snapshot["faults"]
-        for k, (drive, alive) in enumerate(zip(snapshot["drives"], snapshot["heartbeat_ok"])):
-            status = DiagnosticStatus(name=f"{prefix}: drive {drive.node_id} ({drive.joint_name})",
-                                      hardware_id=f"{prefix} {bus_id} canopen node {drive.node_id}")
-            own = [f for f in faults if f.startswith(f"drive {drive.node_id} ")]
-            if own or drive.state.name in ("FAULT", "FAULT_REACTION_ACTIVE"):
-                status.level, status.message = DiagnosticStatus.ERROR, "; ".join(own) or drive.state.name
-            elif not snapshot["booted"]:
-                status.level, status.message = DiagnosticStatus.ERROR, snapshot["boot_error"] or "not booted"
-            elif drive.state.name != "OPERATION_ENABLED":
-                status.level, status.message = DiagnosticStatus.OK, f"{drive.state.name} (not enabled)"
-            else:
-                status.level, status.message = DiagnosticStatus.OK, "OPERATION_ENABLED"
-            status.values = [KeyValue(key=k, value=str(v)) for k, v in (
-                ("state", drive.state.name), ("statusword", f"0x{drive.statusword:04X}"), ("nmt", drive.nmt_state),
-                ("heartbeat_ok", alive), ("position_rad", f"{drive.position:.6f}"),
-                ("torque_nm", f"{drive.torque:.3f}"), ("following_error_rad", f"{drive.following_error:.6f}"),
-                ("last_emcy", drive.last_emcy_text or "none"), ("tpdos", drive.tpdo_count),
-                ("mode_display", drive.mode_display), ("homed", snapshot["homed"][k]))]
-            array.status.append(status)
-        bus = DiagnosticStatus(name=f"{prefix}: bus", hardware_id=f"{prefix} {bus_id}")
-        # What the bus does now: a trajectory that has ended no longer counts as streaming.
-        activity = "idle"
-        if snapshot["enabled"]:
-            activity = "streaming" if snapshot["streaming"] else "holding"
-        if faults:
-            bus.level, bus.message = DiagnosticStatus.ERROR, "quick stop: " + "; ".join(faults)
-        elif not snapshot["booted"]:
-            bus.level, bus.message = DiagnosticStatus.ERROR, f"boot failed: {snapshot['boot_error']}"
-        elif snapshot["bus_state"] != "ACTIVE":
-            bus.level, bus.message = DiagnosticStatus.WARN, f"CAN bus {snapshot['bus_state']} ({snapshot['error_frames']} error frames)"
-        elif snapshot["mode"] == Mode.QUICK_STOP:
-            bus.level, bus.message = DiagnosticStatus.WARN, "halted (quick stop): call enable"
-        elif activity == "idle":
-            bus.level, bus.message = DiagnosticStatus.OK, "idle: drives disabled (call enable)"
-        elif activity == "streaming":
-            bus.level, bus.message = DiagnosticStatus.OK, "streaming a trajectory"
-        else:
-            bus.level, bus.message = DiagnosticStatus.OK, "holding position (enabled, no trajectory playing)"
-        p99 = snapshot["late_p99"]
-        bus.values = [KeyValue(key=k, value=str(v)) for k, v in (
-            ("activity", activity), ("sync_period_s", self.master.config.sync_period), ("ticks", snapshot["ticks"]),
-            ("missed_periods", snapshot["missed"]), ("late_p99_ms", f"{p99 * 1e3:.3f}" if math.isfinite(p99) else "n/a"),
-            ("unknown_frames", snapshot["unknown_frames"]), ("malformed_frames", snapshot["malformed_frames"]),
-            ("send_failures", snapshot["send_failures"]), ("clamped_setpoints", snapshot["clamped"]),
-            ("bus_state", snapshot["bus_state"]), ("error_frames", snapshot["error_frames"]),
-            ("trajectories_accepted", snapshot["accepted"]), ("trajectories_rejected", snapshot["rejected"] + 0),
-            ("trajectories_late", snapshot["late"]), ("last_trajectory", self.last_trajectory_result),
-            ("gripper_output", "none" if snapshot["gripper"] is None else
-             "drive {joint} bit {bit}: {state}, {pending} switches pending, {applied} applied".format(
-                 state="on" if snapshot["gripper"]["on"] else "off", **snapshot["gripper"])),
-            ("last_gripper_command", self.gripper_result),
-            ("last_event", snapshot["events"][-1][1] if snapshot["events"] else ""))]
-        array.status.append(bus)
-        array.status.append(self._command_source_status(prefix, bus_id))
+        array.status = drive_statuses(where, snapshot)
+        array.status.append(bus_status(where, snapshot, self.master.config.sync_period, self.last_trajectory_result,
+                                       self.gripper_result))
+        array.status.append(self._command_source_status(where))
         self.diagnostics_pub.publish(array)
 
     def _intake_problem(self) -> str:
@@ -732,32 +688,13 @@ class CanBridgeNode(Node):
             self.get_logger().error(problem)
         return problem
 
-    def _command_source_status(self, prefix: str, bus_id: str) -> DiagnosticStatus:
+    def _command_source_status(self, where: StatusNames) -> DiagnosticStatus:
         intake_problem = self._intake_problem()
         with self._arbiter_lock:
             summary = self.arbiter.summary()
             gripper = self.gripper_arbiter.summary()
-        summary["gripper_commands_from_sources"] = gripper["trajectories_from_sources"]
-        summary["foreign_gripper_commands"] = gripper["foreign_trajectories"]
-        summary["foreign_gripper_publishers"] = gripper["foreign_publishers"]
-        if gripper["problem"] != "none" and summary["problem"] == "none":
-            summary["problem"] = gripper["problem"]
-        status = DiagnosticStatus(name=f"{prefix}: command source", hardware_id=f"{prefix} {bus_id}")
-        if intake_problem:
-            status.level, status.message = DiagnosticStatus.ERROR, intake_problem
-        elif summary["problem"] != "none":
-            status.level, status.message = DiagnosticStatus.ERROR, summary["problem"]
-        elif time.monotonic() - self._last_refusal < FOREIGN_WARN_WINDOW:
-            status.level = DiagnosticStatus.WARN
-            status.message = (f"refused {summary['foreign_trajectories']} trajectories from {summary['foreign_publishers']}, "
-                              f"{summary['foreign_gripper_commands']} gripper commands from "
-                              f"{summary['foreign_gripper_publishers']}")
-        elif summary["recognised"] == "none":
-            status.level, status.message = DiagnosticStatus.OK, f"waiting for {summary['sources']}"
-        else:
-            status.level, status.message = DiagnosticStatus.OK, f"executing trajectories of {summary['recognised']} only"
-        status.values = [KeyValue(key=k, value=v) for k, v in summary.items()]
-        return status
+        recent = time.monotonic() - self._last_refusal < FOREIGN_WARN_WINDOW
+        return command_source_status(where, summary, gripper, intake_problem, recent)
 
     def _stop_trajectory_loop(self) -> None:
         if getattr(self, "_trajectory_loop", None) is not None:

@@ -8,7 +8,9 @@ Interfaces (relative names):
 - action `move_to` (par4_msgs/MoveTo): jerk-limited point-to-point (or pick/place arch) move;
 - publishes `joint_trajectory` (trajectory_msgs/JointTrajectory, to the bridge), `reference_pose`
   (geometry_msgs/PoseStamped, the planned TCP pose while executing), `cycle_events`
-  (par4_msgs/CycleEvent) and `cycle_metrics` (par4_msgs/CycleMetrics); subscribes `joint_states`.
+  (par4_msgs/CycleEvent) and `cycle_metrics` (par4_msgs/CycleMetrics); subscribes `joint_states`,
+  `drive_states` and `joint_trajectory_results` (par4_msgs/TrajectoryResult: the bridge's answer to each
+  trajectory; a piece of the running goal refused aborts it with the bridge's code and reason).
 
 One goal at a time, over both actions, as control_msgs/FollowJointTrajectory servers do: the goal
 response rejects a goal that arrives while another runs (the running goal is not preempted) and a goal
@@ -52,7 +54,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from par4_msgs.action import MoveTo, RunCycles
-from par4_msgs.msg import CycleEvent, CycleMetrics, CycleSpec, DriveState
+from par4_msgs.msg import CycleEvent, CycleMetrics, CycleSpec, DriveState, ErrorCode, TrajectoryResult
 from par4_msgs.srv import PlanCycle
 
 from ..codes import Code
@@ -62,7 +64,7 @@ from ..dynamics import PARAMETER_RANGES as DYNAMICS_RANGES
 # The execution core's names stay importable from here (tests and tools use them).
 from ..execution import (CycleMetricsData, CyclesFeedback, CycleWindow, DelayEstimator, Event,  # noqa: F401
                          Execution, GoalFailure, MoveFeedback, Piece, RobotFeedback, Settings, SilenceWatch,
-                         StateBuffer, Timeline, default_parameters, finite_nonnegative)
+                         StateBuffer, Timeline, default_parameters, finite_nonnegative, sec_nanosec)
 from ..goal_fields import FieldError, validate_goal
 from ..memory_probe import release_free_memory
 from ..motion_check import JointPlan
@@ -165,21 +167,13 @@ def stamp_to_seconds(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
-def _sec_nanosec(t: float) -> tuple[int, int]:
-    sec = math.floor(t)
-    nanosec = int(round((t - sec) * 1e9))
-    if nanosec >= 1_000_000_000:
-        sec, nanosec = sec + 1, nanosec - 1_000_000_000
-    return int(sec), nanosec
-
-
 def seconds_to_stamp(t: float) -> TimeMsg:
-    sec, nanosec = _sec_nanosec(t)
+    sec, nanosec = sec_nanosec(t)
     return TimeMsg(sec=sec, nanosec=nanosec)
 
 
 def seconds_to_duration(t: float) -> DurationMsg:
-    sec, nanosec = _sec_nanosec(t)
+    sec, nanosec = sec_nanosec(t)
     return DurationMsg(sec=sec, nanosec=nanosec)
 
 
@@ -314,6 +308,7 @@ class TrajectoryNode(Node):
         # a drive that is not OPERATION_ENABLED refuses goals and aborts a running one.
         self._robot = RobotFeedback(settings.model.joint_names, settings.timing["max_playback_delay"])
         self._robot.owner.own = self.get_fully_qualified_name()  # as the bridge names this node
+        self._robot.refusals.own = self.get_fully_qualified_name()
         self._outputs = RosOutputs(self)
         self._execution = Execution(settings, self._robot, self._outputs, now=self._now, logger=self.get_logger())
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -332,6 +327,9 @@ class TrajectoryNode(Node):
                                  callback_group=states_group)
         self.create_subscription(DriveState, "drive_states", self._on_drive_state,
                                  QoSProfile(depth=STATE_QUEUE_DEPTH), callback_group=states_group)
+        # The bridge's answers to the pieces sent (reliable, as the pieces; a refused one aborts the goal)
+        self.create_subscription(TrajectoryResult, "joint_trajectory_results", self._on_trajectory_result,
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE), callback_group=group)
         self._states_loop = (DirectLoop(self, group=states_group).start()
                              if isinstance(states_group, DirectLoopGroup) else None)
         self.create_service(PlanCycle, "plan_cycle", self._plan_cycle_service, callback_group=group)
@@ -474,6 +472,11 @@ class TrajectoryNode(Node):
         self._robot.drive_state(msg.joint_name, msg.state, msg.state_name, msg.position, msg.following_error,
                                 msg.playback_delay, stamp_to_seconds(msg.header.stamp), self._now(),
                                 msg.trajectory_source)
+
+    def _on_trajectory_result(self, msg: TrajectoryResult) -> None:
+        stamp = msg.header.stamp
+        self._robot.refusals.answer(stamp.sec, stamp.nanosec, msg.source, msg.error_code.val, msg.error_code.message,
+                                    success=ErrorCode.SUCCESS)
 
     # ------------------------------------------------------------------------------ requests
     def _limits_from_msg(self, msg, settings: Settings) -> tuple[ToolLimits, bool]:
