@@ -474,3 +474,22 @@ def test_lockstep_drives_in_mode_7_play_a_move_with_one_record_per_sync():
         end = _fast_move(master)
         assert wait_until(lambda: np.allclose([d.q for d in _drives(master, sims)], end, atol=2e-3), timeout=3.0)
         assert not master.faults and all(d.underrun_periods == 0 for d in _drives(master, sims))
+
+
+def test_a_stall_of_the_bus_costs_lockstep_drives_in_mode_7_nothing():
+    """Lock-step drives pause with this process: a stall of the SYNC thread (the lock held 20 ms mid-move,
+    10 periods) pauses the stream, and the next tick sends its own record only. It sent the missed
+    periods' records as well, which the drives queued and played one per SYNC, that many periods behind:
+    a following-error fault (0.05-0.08 rad) in 5 of 5 such runs."""
+    import time
+
+    with bridge(enable=True, drive_mode="ip_buffered") as (master, sims):
+        end = _fast_move(master)
+        time.sleep(0.08)  # mid-move, near the peak speed
+        missed = master.stats.missed_periods
+        with master.lock:
+            time.sleep(0.02)
+        assert wait_until(lambda: np.allclose([d.q for d in _drives(master, sims)], end, atol=2e-3), timeout=5.0), \
+            master.faults
+        assert master.stats.missed_periods - missed >= 5  # the stall happened
+        assert not master.faults and all(d.underrun_periods == 0 for d in _drives(master, sims))

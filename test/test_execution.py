@@ -259,8 +259,8 @@ def test_silence_aborts_with_timed_out_and_a_busy_execution_refuses(settings):
 
 def test_the_bridge_answer_matches_only_this_goals_pieces_by_their_exact_stamp():
     """RefusalWatch: a refusal counts for a piece sent (its stamp to the nanosecond) by this node; a
-    success, another sender's refusal, an unknown stamp or one a nanosecond off do not; a goal's end
-    forgets its pieces."""
+    success, another sender's refusal, an unknown stamp or one a nanosecond off do not; forget() (a goal's
+    start and end) forgets its pieces."""
     from par4_ros.execution import RefusalWatch, sec_nanosec
 
     watch = RefusalWatch(own="/ns/trajectory")
@@ -275,7 +275,7 @@ def test_the_bridge_answer_matches_only_this_goals_pieces_by_their_exact_stamp()
     watch.answer(sec, nanosec, "/ns/trajectory", int(Code.NOT_HOMED), "joint_0 not homed")
     watch.answer(sec, nanosec, "/ns/trajectory", int(Code.TIMED_OUT), "a second answer")
     assert watch.refused() == (int(Code.NOT_HOMED), "joint_0 not homed", pytest.approx(start, abs=1e-9))
-    watch.stop()
+    watch.forget()
     assert watch.refused() is None
     watch.answer(sec, nanosec, "/ns/trajectory", int(Code.NOT_HOMED), "after the goal")
     assert watch.refused() is None

@@ -78,6 +78,7 @@ class BootMixin:
             self._boot_tick = self._tick
             self.boot_error = ""
             self.mode = Mode.DISABLED
+            self.stop_count += 1
             self.faults = []
             self._event("boot complete: drives " + ", ".join(str(d.node_id) for d in self.drives) + " operational")
         self.start_sync()

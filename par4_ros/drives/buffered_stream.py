@@ -69,8 +69,12 @@ class BufferedStreamMixin:
         streaming = self.mode == Mode.ENABLED and self._enabled_all
         lead = self.buffer_lead_periods if streaming else 0
         first = evaluation_time
-        if streaming and self._record_time is not None:
+        if streaming and self._record_time is not None and self.buffer_lead_periods > 0:
             first = self._record_time + period  # every record, those of slots past too (see the docstring)
+        # Lock-step drives (no lead, factory.py) take one record per SYNC and pause with this process: a
+        # stall passed no slot of theirs and the stream paused for it (_missed), so this tick's record is
+        # the only one due. The records of the missed periods as well (7-21 at a 20 ms stall) queued in
+        # their FIFOs and left them that many periods behind: a following-error fault mid-move.
         count = round((evaluation_time + lead * period - first) / period) + 1
         records, trajectory = [], None
         # _setpoints appends one entry per record to _targets; one per tick is kept (below)

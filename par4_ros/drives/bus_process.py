@@ -177,8 +177,11 @@ class BusServer:
 
     def _submit_in_order(self) -> None:
         priority = self.master.config.realtime_priority
-        if priority > 0 and os.sched_getscheduler(0) == os.SCHED_FIFO:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(submission_priority(priority)))
+        try:
+            if priority > 0 and os.sched_getscheduler(0) == os.SCHED_FIFO:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(submission_priority(priority)))
+        except OSError as error:  # (this thread is the only one that answers submissions: it must run)
+            self.master._event(f"trajectory checks at the bus threads' priority ({error})")
         while True:
             request = self._submissions.get()
             if request is None:

@@ -422,6 +422,7 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, K
         with self.lock:
             states = ", ".join(f"{d.node_id}: {d.state.name}" for d in self.drives)
             self.mode = Mode.DISABLED
+            self.stop_count += 1
             self._event(f"enable timed out ({states})")
         return False, f"enable timed out after {self.config.enable_timeout} s ({states})"
 
@@ -469,6 +470,7 @@ class DriveMaster(BootMixin, HomingMixin, StreamingMixin, BufferedStreamMixin, K
             # The drives' TPDOs report FAULT until the reset edge has reached them.
             self._reset_grace_until = self.clock() + max(10 * self.config.sync_period, 0.05)
             self.mode = Mode.DISABLED
+            self.stop_count += 1
             self._event("fault reset")
         return True, "faults cleared" + (f" ({reconfigured})" if reconfigured else "") + "; call enable"
 

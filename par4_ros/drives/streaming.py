@@ -95,13 +95,13 @@ class StreamingMixin:
                 if self.config.require_homing and unhomed:
                     raise TrajectoryError(Code.NOT_HOMED, f"joint(s) {', '.join(unhomed)} not homed or calibrated "
                                                           f"(require_homing): call home (or calibrate) first")
-                if stop_count is not None and stop_count != self.stop_count:
-                    # Even if the drives were enabled again meanwhile: a halt after it is the last word
-                    raise TrajectoryError(Code.DRIVE_FAULT, "a halt, disable or fault came after this trajectory "
-                                                            "was sent: not played")
                 if self.mode != Mode.ENABLED or not self._enabled_all:
                     raise TrajectoryError(Code.DRIVE_FAULT, "drives not enabled" + (
                         " (fault: " + "; ".join(self.faults) + ")" if self.faults else ""))
+                if stop_count is not None and stop_count != self.stop_count:
+                    # Enabled again meanwhile: a halt after it is the last word
+                    raise TrajectoryError(Code.DRIVE_FAULT, "a halt, disable or fault came after this trajectory "
+                                                            "was sent: not played")
                 expected = self._expected_position(trajectory.start_time)
                 start, _, _ = trajectory.evaluate(0.0)
                 gap = np.max(np.abs(start - expected))

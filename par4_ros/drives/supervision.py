@@ -29,8 +29,10 @@ class SupervisionMixin:
             self.faults.append(cause)
             self.fault_log.append((self._tick, self.clock(), cause))
             self._event("FAULT: " + cause)
+            self.stop_count += 1
+        elif self.mode != Mode.QUICK_STOP:
+            self.stop_count += 1
         self.mode = Mode.QUICK_STOP
-        self.stop_count += 1
         self.player.clear()
 
     def _present_causes(self, now: float, for_reset: bool = False) -> list[str]:

@@ -143,7 +143,8 @@ class RefusalWatch:
     plays nothing (a stream's replacement refused: the bridge quick-stops); without this answer the goal
     followed its plan to the end against drives that did not move and failed there with a tolerance
     violation, the bridge's reason only in the bridge's log. Answers are matched by stamp (exact: the
-    (sec, nanosec) the piece went out with) among the pieces sent since the last goal ended (stop()),
+    (sec, nanosec) the piece went out with) among the pieces sent since the monitor of the goal
+    started (forget()),
     and by sender where both are known, so another node's refused trajectory with the same stamp is not
     this goal's.
     """
@@ -154,8 +155,8 @@ class RefusalWatch:
         self._sent: set[tuple[int, int]] = set()
         self._refused: tuple[int, str, float] | None = None  # (code, message, plan time of the piece)
 
-    def stop(self) -> None:
-        """The goal has ended: its pieces and their answers are forgotten."""
+    def forget(self) -> None:
+        """A goal starts or has ended: the pieces sent before and their answers are forgotten."""
         with self._lock:
             self._sent.clear()
             self._refused = None

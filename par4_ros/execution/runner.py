@@ -332,7 +332,13 @@ class Execution:
         """The drives no longer play this timeline (the bridge refused a piece of it and quick-stopped a
         stream that was playing): it ends at plan time `now`, holding where the plan was then, so the goal's
         end waits for no plan the drives do not follow (finish: at most STOP_SETTLE_MARGIN). The hold is
-        never sent (marked sent: a planner thread that sends what is unsent leaves it)."""
+        never sent (marked sent: a planner thread that sends what is unsent leaves it). Pieces after the
+        refused one may be on their way already and be accepted where nothing was playing (the bridge
+        quick-stops only a stream the refused piece was to continue): the empty trajectory now ends
+        whatever plays of them."""
+        end_stream = getattr(self.outputs, "end_stream", None)
+        if end_stream is not None:
+            end_stream()
         X = timeline.reference(now)
         timeline.truncate(now)
         if X is None:
@@ -372,6 +378,7 @@ class Execution:
         estimator.start()
         robot.delay_history.start()
         robot.owner.start(self.now())
+        robot.refusals.forget()  # (an answer to an earlier goal's piece that came after it ended)
         max_error = 0.0
         code, message = Code.SUCCESS, ""
         stopping: Piece | None = None
@@ -446,11 +453,15 @@ class Execution:
             if refused is not None:
                 # Nothing of that piece plays (and a stream it was to continue was quick-stopped by the
                 # bridge): a stop planned from the path would start where the drives are not. Abort now
-                # with the bridge's own reason.
+                # with the bridge's own reason (after the cause of a stop already under way, if any).
                 bridge_code, bridge_message, at = refused
-                code = Code(bridge_code) if bridge_code in Code._value2member_map_ else Code.DRIVE_FAULT
-                message = f"the bridge refused the trajectory from t = {at:.3f}: {bridge_message}"
-                self.logger.error(message)
+                said = f"the bridge refused the trajectory from t = {at:.3f}: {bridge_message}"
+                if code == Code.SUCCESS:
+                    code = Code(bridge_code) if bridge_code in Code._value2member_map_ else Code.DRIVE_FAULT
+                    message = said
+                else:
+                    message = f"{message}; then {said}"
+                self.logger.error(said)
                 self.abandon(timeline, settings, now)
                 break
             other = robot.owner.taken_over_by()
@@ -472,7 +483,7 @@ class Execution:
             self.sleep(period)
         estimator.stop()
         robot.owner.stop()
-        robot.refusals.stop()
+        robot.refusals.forget()
         if self.closing and code == Code.SUCCESS:
             code, message = Code.CANCELED, "node shutting down"
         if timeline.delay > 0:
