@@ -70,6 +70,7 @@ DESCRIPTIONS = {
     "cycle.clearance_height": "m above the end points: the drawn clearance height",
 }
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+STATE_DEPTH = 100  # joint_states kept in and out (0.5 s at 200 Hz)
 
 
 def _visualizer_defaults() -> dict[str, Any]:
@@ -125,9 +126,14 @@ class RobotVisualizer(Node):
         self._scene_pub = self.create_publisher(
             MarkerArray, "scene_markers", LATCHED,
             event_callbacks=PublisherEventCallbacks(matched=self._on_scene_matched))
-        self._joints_pub = self.create_publisher(JointState, "robot_joint_states", QoSProfile(depth=10))
+        # Every joint_states is completed and republished: half a second of them (the bridge's 200 Hz) is kept
+        # on both sides for a moment when this node's executor falls behind (sensor data's depth of 5 lost
+        # some under load), as the trajectory node keeps them. Best effort in, so any publisher matches.
+        self._joints_pub = self.create_publisher(JointState, "robot_joint_states", QoSProfile(depth=STATE_DEPTH))
         self._markers_pub = self.create_publisher(MarkerArray, "robot_markers", QoSProfile(depth=10))
-        self.create_subscription(JointState, "joint_states", self._on_joint_states, qos_profile_sensor_data)
+        self.create_subscription(JointState, "joint_states", self._on_joint_states,
+                                 QoSProfile(depth=STATE_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT,
+                                            durability=qos_profile_sensor_data.durability))
         self.create_subscription(JointTrajectory, "joint_trajectory", self._on_trajectory,
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         self.add_on_set_parameters_callback(self._on_set_parameters)
