@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import os
 import subprocess
+import sys
 import threading
 import time
 
@@ -300,9 +301,19 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
         while time.monotonic() < began + info["cycles_end"] + 0.2 + bus.player.stream_delay:
             time.sleep(0.05)
         feeder.stop()
-        if feeder.refused:
-            raise RuntimeError("trajectory pieces refused or late: " + "; ".join(feeder.refused[:3]))
         floor_result = floor.result() if floor is not None else None
+        refused = ""
+        if feeder.refused:
+            # The stream was quick-stopped (a stall beyond the drives' extrapolation, a following error): the
+            # figures are still this run's, said with why and whether the machine stalled as long (the twin,
+            # same CPU, same window) or the bus process alone.
+            spans = sorted(((b - a) * 1e3, a - began) for a, b in bus.stall_spans())[-3:]
+            refused = (f"STREAM STOPPED, {len(feeder.refused)} pieces refused (first: {feeder.refused[0]}); the bus "
+                       "process's longest SYNC stalls: "
+                       + ", ".join(f"{ms:.1f} ms at {at:.2f} s" for ms, at in reversed(spans))
+                       + (f"; the floor's twin beside it: longest {floor_result['max_ms']:.1f} ms, "
+                          f"{floor_result['missed']} missed" if floor_result else ""))
+            print(f"bench can: {1 / period:.0f} Hz {drive_mode}: {refused}", file=sys.stderr, flush=True)
         # Whatever this process asks for costs the bus process time (a percentile over a minute of
         # ticks, a minute of arm samples): only once the stream has played out.
         lateness_p99 = bus.lateness_percentile(99, last=end.ticks - start.ticks)
@@ -333,7 +344,7 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
             "accel_planned_estimated": planned_est, "jerk_planned_estimated": planned_jerk_est,
             "accel_peak_at": when - began, "extrapolated": extrapolated, "buffered": buffered,
             "drive_mode": drive_mode, "lead_ms": params.get("ip_buffer_lead", 0.0) * 1e3, "cycles": info["count"],
-            "drives_lag_ms": drives_lag * 1e3,
+            "drives_lag_ms": drives_lag * 1e3, "refused": refused,
             "cycle_s": info["duration"], "limits": info["limits"]}
 
 
@@ -461,6 +472,7 @@ def wallclock_figures(result: dict, csp: dict, held: dict, seconds: float) -> li
                f"{result['lead_ms']:.0f} ms ahead (drive_mode ip_buffered): {result['missed']} missed periods "
                f"({result['buffered']} covered by the buffers, {result['extrapolated']} beyond them extrapolated), "
                f"longest stall {result['max_stall_ms']:.1f} ms; faults: {'; '.join(result['faults']) or 'none'}. "
+               f"{result['refused']}{'. ' if result['refused'] else ''}"
                f"The estimator on the plan's own joint samples gives {result['accel_planned_estimated']:.1f} m/s^2 "
                f"(its bias). Side by side, run right after: CSP drives that extrapolate (can_wallclock_csp_peak_"
                f"accel_ratio) {csp['accel_felt']:.1f} m/s^2, ratio {ratio(csp, 'accel'):.2f}, {csp['missed']} "
@@ -507,14 +519,15 @@ def run() -> list[Figure]:
                 f"{result['buffered']} missed periods covered by the drives' input buffers, {result['extrapolated']} "
                 f"bridged by the drives' extrapolation ({WALLCLOCK_EXTRAPOLATION * 1e3:.0f} ms), "
                 f"trajectory delayed {result['delay_s'] * 1e3:.0f} ms "
-                f"by missed periods; faults: {'; '.join(result['faults']) or 'none'}. "
+                f"by missed periods; faults: {'; '.join(result['faults']) or 'none'}. {result['refused']}{'. ' if result['refused'] else ''}"
                 f"Before (master and drives in one process with the caller, as in the node until issue 14): "
                 f"{reference['missed']} missed, p99 {reference['p99_ms']:.3f} ms")
         figures.append(Figure(f"can_{label}_p99_late_ms", result["p99_ms"], "ms",
                               "goal <= floor + 0.1; lateness of served SYNC ticks. " + note))
         figures.append(Figure(f"can_{label}_missed", float(result["missed"]), "periods",
                               "goal <= floor + 2; SYNC periods skipped because the loop woke more than a period late "
-                              f"(the simulated drives' own thread at most {result['drives_lag_ms']:.1f} ms behind the bus)"))
+                              f"(the simulated drives' own thread at most {result['drives_lag_ms']:.1f} ms behind the bus)"
+                              + (f"; {result['refused']}" if result["refused"] else "")))
         figures.append(Figure(f"can_{label}_inprocess_missed", float(reference["missed"]), "periods",
                               f"the reference layout (one process), same seconds, same priority, run after the "
                               f"bus-process stream; floor then {_floor_text(reference['floor'])}"))
