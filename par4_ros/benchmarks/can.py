@@ -309,7 +309,7 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
             # same CPU, same window) or the bus process alone.
             spans = sorted(((b - a) * 1e3, a - began) for a, b in bus.stall_spans())[-3:]
             refused = (f"STREAM STOPPED, {len(feeder.refused)} pieces refused (first: {feeder.refused[0]}); the bus "
-                       "process's longest SYNC stalls: "
+                       "process's longest SYNC stalls among its last 256: "
                        + ", ".join(f"{ms:.1f} ms at {at:.2f} s" for ms, at in reversed(spans))
                        + (f"; the floor's twin beside it: longest {floor_result['max_ms']:.1f} ms, "
                           f"{floor_result['missed']} missed" if floor_result else ""))
