@@ -23,7 +23,7 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any, Mapping, Optional
 
-from .master import BridgeConfig
+from .bridge_config import BridgeConfig
 
 START_TIMEOUT = 60.0   # s for the bus process to import, build and report (a loaded CI machine)
 CALL_TIMEOUT = 5.0     # s for a quick request; slow ones (enable, homing) get their own bound

@@ -269,7 +269,7 @@ class BusServer:
         from ..config import ConfigError
         from ..model import Par4Model
         from . import factory
-        from .master import BridgeConfig
+        from .bridge_config import BridgeConfig
 
         try:
             config = BridgeConfig.from_parameters(params)
@@ -445,7 +445,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     signal.signal(signal.SIGTERM, terminate)
     try:
         setup = connection.recv()
-        from .master import BridgeConfig
+        from .bridge_config import BridgeConfig
         config = BridgeConfig.from_parameters(setup["params"])
         notes, fifo = realtime_setup(config.realtime_priority, config.realtime_cpu)
         server = BusServer(connection, setup)

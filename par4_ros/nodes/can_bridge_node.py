@@ -44,10 +44,11 @@ from ..codes import Code
 from ..command_source import CallerRules, Endpoint, SourceArbiter, node_fqn, normalize_gid
 from ..config import ConfigError, flatten, load_parameters, unflatten
 from ..drives import factory
+from ..drives.bridge_config import BridgeConfig
 from ..drives.bus_client import SILENCE_REPORTED, BusClient, BusProcessGone
 from ..drives.bus_process import trajectory_intake_priority
 from ..drives.gripper import GripperOutputConfig, command_error
-from ..drives.master import BootError, BridgeConfig
+from ..drives.status import BootError
 from ..drives.units import JointScaling
 from ..model import Par4Model
 from .common import (EXIT_HARDWARE_ERROR, StartupError, declare_config_parameters, declare_parameter, error_code,
