@@ -142,7 +142,7 @@ class KernelSyncMixin:
         except Exception as error:
             self.fault(f"periodic SYNC could not start: {error!r}")
             return
-        silent_since, lost, collections_due = self.clock(), False, 0
+        silent_since, lost = self.clock(), False
         try:
             while not stop.is_set():
                 arrived.wait(period)  # woken by each SYNC; the timeout watches for SYNCs that stop coming
@@ -174,9 +174,6 @@ class KernelSyncMixin:
                     self._after_sync(stamp, stamp + 2 * period, stamp)
                 except Exception as error:  # never let the loop die: stop the drives instead
                     self.fault(f"internal error in the refill loop: {error!r}")
-                collections_due += 1
-                if collections_due >= self.young_collection_every > 0:  # (streaming.py)
-                    collections_due = 0
-                    self.collect_young()
+                self._after_tick_collection()
         finally:
             self._stop_periodic_sync()

@@ -39,10 +39,19 @@ class StreamingMixin:
     # collection off (bus_process.YOUNG_COLLECTION_SPACING).
     young_collection_every = 0
     young_collected_at = 0.0  # monotonic time of the last such collection (the bus process's watchdog)
+    _ticks_since_collection = 0
 
     def collect_young(self) -> None:
         gc.collect(0)
         self.young_collected_at = time.monotonic()
+
+    def _after_tick_collection(self) -> None:
+        """The SYNC thread's young collection once young_collection_every ticks have passed (both loops,
+        this one's and kernel_sync's refill loop, call it after a tick's work)."""
+        self._ticks_since_collection += 1
+        if self._ticks_since_collection >= self.young_collection_every > 0:
+            self._ticks_since_collection = 0
+            self.collect_young()
 
     def submit_trajectory(self, times, positions, velocities=None, accelerations=None,
                           start_time: Optional[float] = None, received_time: Optional[float] = None,
@@ -217,7 +226,7 @@ class StreamingMixin:
         clock, stop = self.clock, self._sync_stop
         start = clock()
         self.sync_deadlines = (start, period)  # this loop's deadlines: start + k * period
-        k, collections_due = 1, 0
+        k = 1
         while not stop.is_set():
             deadline = start + k * period
             remaining = deadline - clock()
@@ -253,10 +262,7 @@ class StreamingMixin:
             except Exception as error:  # never let the loop die: stop the drives instead
                 self.fault(f"internal error in the SYNC loop: {error!r}")
             k += 1
-            collections_due += 1
-            if collections_due >= self.young_collection_every > 0:
-                collections_due = 0
-                self.collect_young()
+            self._after_tick_collection()
 
     def _missed(self, skipped: int, deadline: float) -> bool:
         """What `skipped` missed SYNC periods from `deadline` on do to the stream (caller holds the lock).

@@ -336,9 +336,7 @@ class Execution:
         refused one may be on their way already and be accepted where nothing was playing (the bridge
         quick-stops only a stream the refused piece was to continue): the empty trajectory now ends
         whatever plays of them."""
-        end_stream = getattr(self.outputs, "end_stream", None)
-        if end_stream is not None:
-            end_stream()
+        self.end_stream()
         X = timeline.reference(now)
         timeline.truncate(now)
         if X is None:
@@ -346,6 +344,12 @@ class Execution:
         trajectory = CartesianTrajectory([hold(X, 0.0)], settings.limits)
         piece = timeline.add(self.make_piece("stop", now, trajectory, settings.checker.check(trajectory), settings))
         piece.sent = True
+
+    def end_stream(self) -> None:
+        """The empty trajectory (the bridge quick-stops a stream still playing), where the outputs have one."""
+        end_stream = getattr(self.outputs, "end_stream", None)
+        if end_stream is not None:
+            end_stream()
 
     def send(self, piece: Piece) -> None:
         """A piece on its way to the bridge, its stamp noted first so that the bridge's refusal of it is
@@ -584,9 +588,7 @@ class Execution:
             # Aborted (the bridge or the joint_states stalled, a fault, a path violation) or failed at its
             # end (measurements late: a bridge that lags may still be playing the goal): the stop may not
             # have reached the bridge in time, so the goal's end says that nothing of it may play on.
-            end_stream = getattr(self.outputs, "end_stream", None)
-            if end_stream is not None:
-                end_stream()
+            self.end_stream()
         return code, message, final_error, settle
 
     def event(self, event: Event, t: float, index: int = 0, planned: float = 0.0,
