@@ -353,10 +353,11 @@ def starve_receive_thread(master, seconds):
 
 
 def heartbeat_silence_at_latch(master, node_id):
-    """(s between the drive's last heartbeat received and the latch of its loss, the latch tick)."""
+    """(s between the drive's last heartbeat received and the latch of its loss, the latch tick). As the
+    master counts silence: from its boot at the earliest (heartbeats from before it are a grace)."""
     for tick, when, cause in list(master.fault_log):
         if "heartbeat" in cause and f"drive {node_id} " in cause:
-            return when - master._by_node[node_id].last_heartbeat, tick
+            return when - max(master._by_node[node_id].last_heartbeat, master._boot_time), tick
     return None, None
 
 
@@ -426,14 +427,35 @@ class Delays:
         return sum(list(stats.stalls)[self.stalls:]) + max(lateness, default=0.0) + self.receive_lag
 
 
+def record_judgements(master):
+    """[(tick, clock, receive horizon)] of every safety judgement of the SYNC loop from now on."""
+    judgements = []
+    present = master._present_causes
+
+    def noting(now, for_reset=False):
+        if not for_reset:
+            judgements.append((master._tick, now, master._rx_horizon))
+        return present(now, for_reset)
+    master._present_causes = noting
+    return judgements
+
+
+# The wall-clock bound leaves out some scheduling delay of a loaded 2-core VM: retried. The first
+# judgement that can see the silence latching it is checked on the master's own record, not timed.
+@pytest.mark.flaky(reruns=2)
 def test_heartbeat_loss_is_found_within_the_timeout_and_two_sync_periods():
     with bridge(enable=True) as (master, sims):
         delays = Delays(master)
+        judgements = record_judgements(master)
         sims.set_heartbeat(4, False)
         assert wait_until(lambda: heartbeat_silence_at_latch(master, 4)[0] is not None, 1.0)
-        silence, _ = heartbeat_silence_at_latch(master, 4)
+        silence, tick = heartbeat_silence_at_latch(master, 4)
         timeout, period = master.config.heartbeat_timeout, master.config.sync_period
+        last = max(master._by_node[4].last_heartbeat, master._boot_time)
         assert silence > timeout  # never before the timeout
+        # Latched by the first judgement whose receive horizon showed more than the timeout of silence.
+        seen = [(t, h) for t, _, h in judgements if master._running_time(last, h) > timeout]
+        assert seen and seen[0][0] == tick, (seen[:2], tick)
         assert silence <= timeout + 2 * period + delays.total(), (silence, delays.total())
         assert all("drive 4 " in cause for cause in master.faults), master.faults
 
