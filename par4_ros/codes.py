@@ -21,3 +21,4 @@ class Code(IntEnum):
     BUSY = -15
     NOT_HOMED = -16
     FOREIGN_STREAM = -17
+    NOT_A_SOURCE = -18

@@ -18,10 +18,13 @@ commands are not listed and stay open to everyone.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
-from typing import Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 ANYONE = "*"
+UNKNOWN_NODE_NAME = "_NODE_NAME_UNKNOWN_"  # what rmw reports for an endpoint whose node it has not learnt yet
+GRAPH_CATCH_UP_S = 0.5   # longest wait for the graph to name a sender or caller that has just appeared
 
 
 def normalize_gid(gid) -> bytes:
@@ -70,6 +73,7 @@ class Decision:
     publisher: str        # fully qualified node name, or "unknown publisher <gid>"
     reason: str           # why refused ("" when accepted)
     first_from_publisher: bool = False  # the first refusal of this publisher (log it once)
+    node: str = ""        # the publisher's fully qualified node, "" where the graph does not name it
 
 
 @dataclass
@@ -148,16 +152,25 @@ class SourceArbiter:
     def knows(self, gid: bytes) -> bool:
         return any(same_gid(gid, e.gid) for e in self._endpoints)
 
+    def names(self, gid: bytes) -> bool:
+        """The graph lists this publisher with its node's name. A publisher's endpoint is discovered
+        before its node's name (that comes on a topic of its own): a source that publishes at once
+        after it starts is listed, for a moment, under _NODE_NAME_UNKNOWN_."""
+        return any(same_gid(gid, e.gid) and UNKNOWN_NODE_NAME not in e.node for e in self._endpoints)
+
     def decide(self, gid) -> Decision:
         gid = normalize_gid(gid)
         if any(same_gid(gid, allowed) for allowed in self.source_gids()):
             self.accepted += 1
             node = next((e.node for e in self._endpoints if same_gid(gid, e.gid)), "source")
-            return Decision(True, node, "")
+            return Decision(True, node, "", node=node if node != "source" else "")
         endpoint = next((e for e in self._endpoints if same_gid(gid, e.gid)), None)
         if endpoint is None:
             publisher = f"unknown publisher {gid.hex()}"
             reason = "its publisher is not in the ROS graph"
+        elif UNKNOWN_NODE_NAME in endpoint.node:
+            publisher = f"unnamed publisher {gid.hex()}"
+            reason = f"the ROS graph has not named its node (waited {GRAPH_CATCH_UP_S} s)"
         elif endpoint.node in self._allowed:
             publisher = f"{endpoint.node} ({gid.hex()})"
             reason = "; ".join(self._impostors.get(endpoint.node, ["not the pinned publisher of this source"]))
@@ -166,7 +179,8 @@ class SourceArbiter:
             reason = f"not a command source (allowed: {', '.join(self._allowed)})"
         count = self.refused.get(publisher, 0) + 1
         self.refused[publisher] = count
-        return Decision(False, publisher, reason, first_from_publisher=count == 1)
+        node = endpoint.node if endpoint is not None and UNKNOWN_NODE_NAME not in endpoint.node else ""
+        return Decision(False, publisher, reason, first_from_publisher=count == 1, node=node)
 
     @property
     def refused_total(self) -> int:
@@ -182,6 +196,24 @@ class SourceArbiter:
             "foreign_publishers": ", ".join(f"{p} ({n})" for p, n in sorted(self.refused.items())) or "none",
             "problem": "; ".join(r for reasons in self._impostors.values() for r in reasons) or "none",
         }
+
+
+def wait_until_named(named: Callable[[], bool], refresh: Callable[[], None], timeout: float = GRAPH_CATCH_UP_S,
+                     clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
+                     poll: float = 0.01) -> bool:
+    """Refresh the graph until `named()` (the sender is listed with its node's name) or `timeout` has
+    passed; True if named. A message or request can reach us before the graph names its sender (see
+    SourceArbiter.names): waited out, so a source that is quick is not refused."""
+    deadline = clock() + timeout
+    while True:
+        if named():
+            return True
+        refresh()
+        if named():
+            return True
+        if clock() >= deadline:
+            return False
+        sleep(poll)
 
 
 def present_hex(gids: Iterable[bytes]) -> str:

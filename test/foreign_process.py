@@ -18,9 +18,12 @@ import rclpy
 from builtin_interfaces.msg import Duration, Time
 from rclpy.duration import Duration as RclDuration
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from par4_msgs.msg import ErrorCode, TrajectoryResult
 
 JOINTS = ["joint_0", "joint_1", "joint_2", "joint_3"]
 
@@ -104,12 +107,22 @@ def attack(args) -> int:
         return 1
     measured = from_measured(intruder, args.amplitude, f"{ns.rstrip('/')}/joint_states")
     recorded = from_bag(args.bag)
+    # The bridge's answers, as a sender reads them (its NOT_A_SOURCE refusals among them).
+    answers = []
+    intruder.create_subscription(TrajectoryResult, f"{ns.rstrip('/')}/joint_trajectory_results", answers.append,
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
     print("publishing", flush=True)
     publish(intruder, publishers["intruder"], [measured] * args.count, 0.1)
     publish(nodes["player"], publishers["player"], recorded, 0.1)
     publish(nodes["impostor"], publishers["impostor"], recorded, 0.1)
     publish(nodes["robot2"], publishers["robot2"], [measured] * 3, 0.1)
-    print(f"published {args.count + 2 * len(recorded) + 3}", flush=True)
+    total = args.count + 2 * len(recorded) + 3
+    print(f"published {total}", flush=True)
+    refusals = lambda: [a for a in answers if a.error_code.val == ErrorCode.NOT_A_SOURCE]  # noqa: E731
+    spin_until(intruder, lambda: len(refusals()) >= total, 5.0)
+    for answer in refusals():
+        print(f"answered NOT_A_SOURCE stamp={answer.header.stamp.sec}.{answer.header.stamp.nanosec:09d} "
+              f"points={answer.points} source={answer.source!r} message={answer.error_code.message}", flush=True)
     print(call(intruder, "enable"), flush=True)
     for node in nodes.values():
         node.destroy_node()

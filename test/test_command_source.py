@@ -1,7 +1,8 @@
 """Command source arbitration and caller rules (par4_ros.command_source, no ROS)."""
 import pytest
 
-from par4_ros.command_source import (CallerRules, Endpoint, SourceArbiter, normalize_gid, qualify, same_gid)
+from par4_ros.command_source import (GRAPH_CATCH_UP_S, CallerRules, Endpoint, SourceArbiter, normalize_gid, qualify,
+                                     same_gid, wait_until_named)
 
 OWN = bytes.fromhex("010f78fde448016a0000000000002603")
 PLAYER = bytes.fromhex("010f78fd11111111000000000000aa03")
@@ -41,6 +42,41 @@ def test_a_publisher_the_graph_does_not_know_is_refused():
     arbiter = SourceArbiter(["trajectory"], "/")
     decision = arbiter.decide(PLAYER)
     assert not decision.accepted and "not in the ROS graph" in decision.reason
+
+
+UNNAMED = "/_NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_"  # as rmw lists an endpoint before its node's name
+
+
+def test_a_source_listed_before_its_node_is_named_is_accepted_once_named():
+    # The CI failure of 2026-12-24: the trajectory node's first message came while the graph listed
+    # its publisher unnamed; refused as "not a command source", the goal then failed.
+    arbiter = SourceArbiter(["trajectory"], "/")
+    graph = [[Endpoint(UNNAMED, OWN)], [Endpoint(UNNAMED, OWN)], [Endpoint("/trajectory", OWN)]]
+    refreshes, now = [], [0.0]
+
+    def refresh():
+        refreshes.append(now[0])
+        arbiter.update(graph[min(len(refreshes) - 1, len(graph) - 1)])
+
+    def sleep(seconds):
+        now[0] += seconds
+    assert not arbiter.names(OWN)
+    assert wait_until_named(lambda: arbiter.names(OWN), refresh, clock=lambda: now[0], sleep=sleep)
+    assert len(refreshes) == 3 and arbiter.decide(OWN).accepted
+
+
+def test_a_publisher_that_stays_unnamed_is_refused_after_the_wait():
+    arbiter = SourceArbiter(["trajectory"], "/")
+    now = [0.0]
+
+    def sleep(seconds):
+        now[0] += seconds
+    named = wait_until_named(lambda: arbiter.names(OWN), lambda: arbiter.update([Endpoint(UNNAMED, OWN)]),
+                             clock=lambda: now[0], sleep=sleep)
+    assert not named and GRAPH_CATCH_UP_S <= now[0] < GRAPH_CATCH_UP_S + 0.05
+    decision = arbiter.decide(OWN)
+    assert not decision.accepted and decision.publisher.startswith("unnamed publisher")
+    assert "not named its node" in decision.reason
 
 
 def test_an_alternative_source_is_named_in_the_config():

@@ -206,6 +206,15 @@ def test_foreign_trajectories_and_a_bag_replay_move_no_joint(stack, tmp_path):
     t_attack = time.monotonic()
     code, out = finish(foreign("attack", str(bag), "--count", "5"))
     assert code == 0 and "published 14" in out, out
+    # Each refused trajectory was answered from its header alone: NOT_A_SOURCE, the bridge's reason,
+    # its points, its sender's node where the graph names it.
+    answers = [line for line in out.splitlines() if line.startswith("answered NOT_A_SOURCE")]
+    assert len(answers) == 14, out
+    assert sum(f"source='/{NAMESPACE}/intruder'" in a and "not a command source" in a and "points=51" in a
+               for a in answers) == 5, answers
+    assert sum("stamp=1700000001.000000000" in a for a in answers) == 2, answers  # the bag's and the impostor's
+    assert sum(f"source='/{NAMESPACE}/trajectory'" in a for a in answers) == 3, answers  # the impostor
+    assert sum("source='/robot2/trajectory'" in a for a in answers) == 3, answers
     # It also called enable: refused (only the operator may), and said so.
     assert f"success=False message=enable refused: /{NAMESPACE}/intruder may not call it" in out, out
     time.sleep(1.5)  # longer than any of the foreign trajectories would have played

@@ -146,3 +146,45 @@ def test_a_second_source_taking_over_aborts_the_goal_with_foreign_stream(ros):
         for node in reversed(nodes):
             node.destroy_node()
         thread.join(timeout=2.0)
+
+
+def test_a_trajectory_node_that_is_not_a_command_source_ends_its_goal_at_once_with_not_a_source(ros):
+    """A bridge that takes trajectories only from `planner` refuses the trajectory node's, unread, and
+    answers each with NOT_A_SOURCE: the goal ends at once with the bridge's reason, not at its planned
+    end with a tolerance violation (the drives never moved)."""
+    namespace = "auth_not_source"
+    executor = MultiThreadedExecutor(num_threads=6)
+    bridge = CanBridgeNode(namespace=namespace, parameter_overrides=[
+        Parameter("channel", value=f"auth_not_source_{time.monotonic_ns()}"), Parameter("drive_state_rate", value=50.0),
+        Parameter("realtime_priority", value=80), Parameter("command_sources", value=["planner"])])
+    trajectory = TrajectoryNode(namespace=namespace)
+    operator = Watcher(namespace)
+    nodes = (bridge, trajectory, operator)
+    for node in nodes:
+        executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        assert wait_until(lambda: len(operator.positions) > 5, 10.0)
+        assert operator.call("enable").success
+        assert wait_until(operator.enabled, 10.0), list(bridge.master.fault_log)
+        assert operator.run.wait_for_server(timeout_sec=10.0)
+        handle = wait_for(operator.run.send_goal_async(RunCycles.Goal(cycles=20)), 10.0)
+        assert handle.accepted
+        t_goal = time.monotonic()
+        result = wait_for(handle.get_result_async(), 30.0).result
+        ended_after = time.monotonic() - t_goal
+        assert result.code.val == ErrorCode.NOT_A_SOURCE, result.code.message
+        assert f"/{namespace}/trajectory" in result.code.message and "not a command source" in result.code.message
+        assert ended_after < 3.0  # at once, not after the 20 cycles' planned end (5.6 s)
+        assert bridge.arbiter.refused.get(f"/{namespace}/trajectory", 0) >= 1 and bridge.arbiter.accepted == 0
+    finally:
+        executor.shutdown(timeout_sec=2.0)
+        operator.loop.stop()
+        for node in nodes:
+            executor.remove_node(node)
+        trajectory.close()
+        bridge.close()
+        for node in reversed(nodes):
+            node.destroy_node()
+        thread.join(timeout=2.0)

@@ -19,6 +19,8 @@ int32 DRIVE_FAULT = -14           # a drive is in fault, not enabled, or the bus
 int32 BUSY = -15                  # another goal is active (goals are rejected, not preempted)
 int32 NOT_HOMED = -16             # a joint is not homed or calibrated and the bridge requires it (require_homing)
 int32 FOREIGN_STREAM = -17        # the drives play a trajectory another node sent (a second command source)
+int32 NOT_A_SOURCE = -18          # the sender is not one of the bridge's command sources (command_sources), or
+                                  # cannot be told from another node of its name: nothing of it was read
 
 int32 val
 string message                    # human-readable reason; empty on SUCCESS

@@ -305,6 +305,18 @@ def joint_trajectory_stamp(raw) -> float:
     return sec + nanosec * 1e-9
 
 
+def joint_trajectory_header(raw) -> tuple[int, int, str, int]:
+    """(stamp sec, stamp nanosec, frame_id, number of points) of a trajectory_msgs/JointTrajectory,
+    without reading the points."""
+    cursor = _Cursor(raw)
+    sec, nanosec = cursor.time()
+    frame_id = cursor.string()
+    cursor.strings()  # joint_names
+    points = cursor.u32()
+    cursor.finish()
+    return sec, nanosec, frame_id, points
+
+
 _DRIVE_STATE_LAYOUTS: dict[int, list[tuple[bytes, dict, int]]] = {}   # size -> (prefix, fields, offset)
 _FIVE_F64 = struct.Struct("<5d")
 

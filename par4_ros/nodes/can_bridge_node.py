@@ -4,8 +4,8 @@ runs in a process of its own without ROS (par4_ros.drives.bus_process, issue 14)
 talks to it (par4_ros.drives.bus_client), so nothing the node does can delay SYNC.
 
 Subscribes joint_trajectory (trajectory_msgs/JointTrajectory) and plays it on its own clock, answering
-each one it reads on joint_trajectory_results (par4_msgs/TrajectoryResult: its stamp, its sender, SUCCESS
-or why nothing of it is played); publishes joint_states, playback_time (sensor_msgs/TimeReference: each joint_states' plan-clock time), drive_states
+each one it receives on joint_trajectory_results (par4_msgs/TrajectoryResult: its stamp, its sender, SUCCESS
+or why nothing of it is played; NOT_A_SOURCE, from its header alone, for one refused for its sender); publishes joint_states, playback_time (sensor_msgs/TimeReference: each joint_states' plan-clock time), drive_states
 (par4_msgs/DriveState, one per drive), /diagnostics (one status per drive and
 one for the bus); joint_states (each a complete set of the drives' answers to one SYNC, published when
 there is a newer one) and drive_states are stamped with the measurement time, that SYNC's, on the
@@ -16,7 +16,9 @@ each command's stamp (par4_ros.drives.gripper).
 
 Who may move the robot (par4_ros.command_source): trajectories (and gripper commands) are executed only from the nodes in
 `command_sources` (default: the trajectory node of this namespace), recognised per message by the
-publisher's GID; others are refused, counted, logged once per publisher and reported in /diagnostics.
+publisher's GID (a publisher the graph lists before naming its node is waited for, 0.5 s at most);
+others are refused unread, answered NOT_A_SOURCE, counted, logged once per publisher and reported in
+/diagnostics.
 `enable` and `reset_fault` may be called by the nodes in `callers.<service>`; the caller of every
 service is logged. halt and disable are open to everyone.
 """
@@ -40,8 +42,9 @@ from trajectory_msgs.msg import JointTrajectory
 
 from par4_msgs.msg import DriveState, GripperCommand, TrajectoryResult
 
+from ..bag.fastcdr import FastPathError, joint_trajectory_header
 from ..codes import Code
-from ..command_source import CallerRules, Endpoint, SourceArbiter, node_fqn, normalize_gid
+from ..command_source import CallerRules, Endpoint, SourceArbiter, node_fqn, normalize_gid, wait_until_named
 from ..config import ConfigError, flatten, load_parameters, unflatten
 from ..drives import factory
 from ..drives.bridge_config import BridgeConfig
@@ -208,6 +211,7 @@ class CanBridgeNode(Node):
         except ValueError as error:
             raise SystemExit(f"can_bridge: invalid parameters: {error}") from error
         self._arbiter_lock = threading.Lock()
+        self._waited_for_name: set[bytes] = set()  # publishers the graph did not name in GRAPH_CATCH_UP_S
         self._last_refusal = -math.inf
         self.stream_source = ""  # the command source whose trajectory was accepted last
         self.model = Par4Model.from_parameters(params)
@@ -259,7 +263,8 @@ class CanBridgeNode(Node):
         trajectory_group = DirectLoopGroup() if direct_loop_available() else MutuallyExclusiveCallbackGroup()
         # (the sender checked before the message is read: a foreign trajectory costs no deserialisation)
         self._trajectory_sub = IdentifiedSubscription(self, JointTrajectory, "joint_trajectory", self._on_trajectory,
-                                                      10, callback_group=trajectory_group, admit=self._source_of)
+                                                      10, callback_group=trajectory_group, admit=self._source_of,
+                                                      refused=self._answer_refused_trajectory)
         # Gripper switches: only from the command sources, scheduled on the bus process's clock (gripper.py).
         self._gripper_sub = IdentifiedSubscription(self, GripperCommand, "gripper_command", self._on_gripper_command,
                                                    100, callback_group=ReentrantCallbackGroup(),
@@ -372,15 +377,20 @@ class CanBridgeNode(Node):
         if gid is None:
             self.get_logger().error(f"{topic} refused: no publisher GID with the message", throttle_duration_sec=10.0)
             return None
-        with self._arbiter_lock:
-            known = arbiter.knows(normalize_gid(gid))
-        if not known:
-            self._refresh_sources()
+        gid = normalize_gid(gid)
+
+        def named() -> bool:
+            with self._arbiter_lock:
+                return arbiter.names(gid)
+        # Waited out once per publisher: one that stays unnamed delays only its first message.
+        if gid not in self._waited_for_name and not wait_until_named(named, self._refresh_sources):
+            self._waited_for_name.add(gid)
         with self._arbiter_lock:
             decision = arbiter.decide(gid)
         if decision.accepted:
             return decision.publisher
         self._last_refusal = time.monotonic()
+        info["refusal"] = decision
         if topic == "joint_trajectory":
             self.last_trajectory_result = f"REFUSED: from {decision.publisher}"
         else:
@@ -389,6 +399,22 @@ class CanBridgeNode(Node):
             self.get_logger().warning(f"{topic} from {decision.publisher} refused: {decision.reason} "
                                       "(further ones from it are counted in /diagnostics, not logged)")
         return None
+
+    def _answer_refused_trajectory(self, data: bytes, info: dict) -> None:
+        """A trajectory refused for its sender is answered as a read one is (joint_trajectory_results),
+        from its header alone: its sender learns at once why nothing moves. Its node is the source
+        named in the answer where the graph names it, else none (a sender matches it by stamp)."""
+        decision = info.get("refusal")
+        if decision is None:
+            return
+        try:
+            sec, nanosec, frame_id, points = joint_trajectory_header(data)
+        except FastPathError:  # big-endian or malformed: no stamp to answer with
+            return
+        result = TrajectoryResult(source=decision.node, points=points,
+                                  error_code=error_code(Code.NOT_A_SOURCE, f"from {decision.publisher}: {decision.reason}"))
+        result.header.stamp.sec, result.header.stamp.nanosec, result.header.frame_id = sec, nanosec, frame_id
+        self.trajectory_results_pub.publish(result)
 
     # -- gripper --------------------------------------------------------------------------------
     def _on_gripper_command(self, message: GripperCommand, info: dict) -> None:

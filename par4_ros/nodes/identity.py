@@ -36,7 +36,7 @@ from rclpy.serialization import deserialize_message
 from rclpy.type_support import check_is_valid_msg_type, check_is_valid_srv_type
 from rclpy.waitable import NumberOfEntities, Waitable
 
-from ..command_source import node_fqn, normalize_gid, same_gid
+from ..command_source import GRAPH_CATCH_UP_S, UNKNOWN_NODE_NAME, node_fqn, normalize_gid, same_gid
 from .direct_loop import TakenAndDropped
 
 # pybind11 keeps a simple C++ object's address right after the Python object header.
@@ -103,8 +103,6 @@ def describe_caller(caller: str | None, guid: bytes | None) -> str:
     return f"an unidentified caller (client {guid.hex()} not in the ROS graph)"
 
 
-UNKNOWN_NODE_NAME = "_NODE_NAME_UNKNOWN_"  # what rmw reports for an endpoint whose node it has not learnt yet
-GRAPH_CATCH_UP_S = 0.5   # longest wait for the graph to name a caller that has just appeared
 
 
 def identify(node: Node, service_name: str, header: Any) -> tuple[str | None, str]:
@@ -312,9 +310,11 @@ class IdentifiedSubscription(_OneEntity):
     _libraries = None
 
     def __init__(self, node: Node, msg_type, topic: str, callback: Callable, qos: QoSProfile | int,
-                 callback_group=None, admit: Callable[[dict], Any] | None = None):
+                 callback_group=None, admit: Callable[[dict], Any] | None = None,
+                 refused: Callable[[bytes, dict], None] | None = None):
         """`admit(info)`: asked before the message is deserialised (a 425-point trajectory takes 10-19 ms);
-        None drops the message unread, anything else is passed on as `info['admitted']`."""
+        None drops the message unread, anything else is passed on as `info['admitted']`. `refused(data,
+        info)`: told of each message dropped so (its CDR bytes, undeserialised), to answer it."""
         if IdentifiedSubscription._libraries is None:
             IdentifiedSubscription._libraries = _load_rcl()
         self._rcl, self._rcutils = IdentifiedSubscription._libraries
@@ -324,6 +324,7 @@ class IdentifiedSubscription(_OneEntity):
         self.msg_type = msg_type
         self.callback = callback
         self.admit = admit
+        self.refused = refused
         with node.handle:
             handle = _rclpy.Subscription(node.handle, msg_type, topic, qos.get_c_qos_profile())
         self.topic_name = handle.get_topic_name()
@@ -357,6 +358,8 @@ class IdentifiedSubscription(_OneEntity):
             if self.admit is not None:
                 taken["admitted"] = self.admit(taken)
                 if taken["admitted"] is None:
+                    if self.refused is not None:
+                        self.refused(data, taken)
                     return None
             return deserialize_message(data, self.msg_type), taken
         except Exception as error:  # noqa: BLE001 - told apart from an rcl take error (that one is retried)
