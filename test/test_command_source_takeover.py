@@ -2,6 +2,7 @@
 node of their own in this process. A module of its own so that no other stack runs beside it (the
 stack of test_command_source_ros lives until the end of its module: two bridges and two trajectory
 nodes in one interpreter starved both in CI)."""
+import contextlib
 import threading
 import time
 
@@ -64,6 +65,27 @@ def continuation(streamed: list, ahead: float, keep: float = 0.4) -> JointTrajec
     return None
 
 
+@contextlib.contextmanager
+def spinning(executor, nodes, operator, closing):
+    """The nodes spun by the executor in a thread of its own; afterwards shut down, `closing` closed."""
+    for node in nodes:
+        executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        executor.shutdown(timeout_sec=2.0)
+        operator.loop.stop()
+        for node in nodes:
+            executor.remove_node(node)
+        for node in closing:
+            node.close()
+        for node in reversed(nodes):
+            node.destroy_node()
+        thread.join(timeout=2.0)
+
+
 def test_a_second_source_taking_over_aborts_the_goal_with_foreign_stream(ros):
     """A bridge told to accept a second source (`planner`) plays its trajectory when it sends one
     during a goal: the trajectory node sees the drives play a stream that is not its own and aborts
@@ -85,11 +107,7 @@ def test_a_second_source_taking_over_aborts_the_goal_with_foreign_stream(ros):
     planner.create_subscription(JointTrajectory, "joint_trajectory", streamed.append, 10)
     stranger_run = ActionClient(stranger, RunCycles, "run_cycles")
     nodes = (bridge, trajectory, operator, planner, stranger)
-    for node in nodes:
-        executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    try:
+    with spinning(executor, nodes, operator, closing=(trajectory, bridge)):
         assert wait_until(lambda: len(operator.positions) > 5, 10.0)
         assert operator.call("enable").success
         if not wait_until(operator.enabled, 10.0):
@@ -136,16 +154,6 @@ def test_a_second_source_taking_over_aborts_the_goal_with_foreign_stream(ros):
         assert aborted_after < 5.0  # at once, not after the 20 cycles' planned end
         assert operator.logged(f"run_cycles goal from /{namespace}/stranger rejected")
         assert operator.logged(f"run_cycles goal from /{namespace}/operator")
-    finally:
-        executor.shutdown(timeout_sec=2.0)
-        operator.loop.stop()
-        for node in nodes:
-            executor.remove_node(node)
-        trajectory.close()
-        bridge.close()
-        for node in reversed(nodes):
-            node.destroy_node()
-        thread.join(timeout=2.0)
 
 
 def test_a_trajectory_node_that_is_not_a_command_source_ends_its_goal_at_once_with_not_a_source(ros):
@@ -160,11 +168,7 @@ def test_a_trajectory_node_that_is_not_a_command_source_ends_its_goal_at_once_wi
     trajectory = TrajectoryNode(namespace=namespace)
     operator = Watcher(namespace)
     nodes = (bridge, trajectory, operator)
-    for node in nodes:
-        executor.add_node(node)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    try:
+    with spinning(executor, nodes, operator, closing=(trajectory, bridge)):
         assert wait_until(lambda: len(operator.positions) > 5, 10.0)
         assert operator.call("enable").success
         assert wait_until(operator.enabled, 10.0), list(bridge.master.fault_log)
@@ -178,13 +182,3 @@ def test_a_trajectory_node_that_is_not_a_command_source_ends_its_goal_at_once_wi
         assert f"/{namespace}/trajectory" in result.code.message and "not a command source" in result.code.message
         assert ended_after < 3.0  # at once, not after the 20 cycles' planned end (5.6 s)
         assert bridge.arbiter.refused.get(f"/{namespace}/trajectory", 0) >= 1 and bridge.arbiter.accepted == 0
-    finally:
-        executor.shutdown(timeout_sec=2.0)
-        operator.loop.stop()
-        for node in nodes:
-            executor.remove_node(node)
-        trajectory.close()
-        bridge.close()
-        for node in reversed(nodes):
-            node.destroy_node()
-        thread.join(timeout=2.0)
