@@ -258,3 +258,34 @@ def test_a_master_frozen_mid_motion_leaves_every_drive_stopped_on_its_own_ramp()
             reach = plan_peak[k] * (timeout + 0.1) + plan_peak[k] ** 2 / (2 * master.config.quick_stop_deceleration)
             assert np.ptp(q[after]) <= reach, (k, np.ptp(q[after]), reach)
         assert master.faults  # and the master says so
+
+
+def test_a_master_that_sends_sync_and_heartbeat_but_no_setpoints_trips_the_rpdo_deadline():
+    """RPDO deadline monitoring (CiA 301: the event timer 0x1400:05 that our boot writes, rpdo_timeout):
+    a master whose SYNC and heartbeat go on but whose setpoints stop (a sending path that fails
+    silently) is stopped by the drives: EMCY 0x8250 each, their quick stop (0x6007 = 3), and the master
+    latches the EMCY. Never before the deadline: the same drives streamed without a single event first."""
+    with bridge(enable=True) as (master, sims):
+        timeout, period = master.config.rpdo_timeout, master.config.sync_period
+        assert timeout > 0 and master.config.abort_connection_option == 3
+        time.sleep(0.3)  # streaming (holding) for three deadlines: no event
+        assert all(d.rpdo_watch.events == 0 for d in sims.drives.values()) and not master.faults
+        sent = master._send_setpoints
+        silent_since = []
+
+        def nothing_sent(controlwords, targets, torques):
+            if not silent_since:
+                silent_since.append(master._tick)
+            return np.array(master._to_counts(targets)), None
+        master._send_setpoints = nothing_sent
+        assert wait_until(lambda: sum("RPDO timeout" in c for c in master.faults) == 4, 2.0), master.faults
+        for drive in sims.drives.values():
+            assert drive.rpdo_watch.events == 1 and drive.last_emcy_code == 0x8250
+            # judged on the SYNC count in lock-step: not before the deadline's periods had passed
+            assert drive.sync_count * period >= drive.rpdo_watch.heard[0x200 + drive.node_id] + timeout
+        assert wait_until(lambda: all(d.state == State.SWITCH_ON_DISABLED for d in sims.drives.values()), 2.0), \
+            [d.state for d in sims.drives.values()]
+        master._send_setpoints = sent  # the setpoints back: the communication error clears, the stop stays
+        assert wait_until(lambda: all(d.error_register & 0x10 == 0 for d in sims.drives.values()), 1.0), \
+            [d.error_register for d in sims.drives.values()]
+        assert all(d.state == State.SWITCH_ON_DISABLED for d in sims.drives.values())

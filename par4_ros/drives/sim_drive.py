@@ -16,6 +16,8 @@ heartbeat thread), so that four drives cost two Python threads. Each drive has:
   0x6007: fault, disable voltage or quick stop, from where the arm was when the consumer time ran out,
   a frozen bus process included): sim_drive_connection.py. Over a gap the loop runs on (an arm at rest
   holds at no cost); in PRE-OPERATIONAL too (no PDOs: the drive bridges, ramps down and holds);
+- RPDO deadline monitoring (the event timer 0x1400+n:05): an RPDO not received in time is EMCY 0x8250
+  and the same reaction (sim_drive_connection.py);
 - fault injection: drive fault with EMCY, heartbeat stop, frozen TPDOs.
 Positions are in counts etc. on the bus, exactly like a real drive; units.JointScaling converts.
 """
@@ -122,6 +124,7 @@ class SimulatedDrive(PositionLoop):
         # The master's heartbeat, consumed (0x1016) and what losing it does (0x6007): sim_drive_connection.py
         self.master_watch = connection.HeartbeatConsumer()
         self.master_lost = False  # the reaction to a lost master runs its ramp
+        self.rpdo_watch = connection.RpdoDeadlines()  # the RPDOs' event timers (0x1400+n:05)
         self.tpdos_frozen = False
         # Motor and arm (rad, rad/s at the arm).
         self.q = float(initial_position)
@@ -298,6 +301,7 @@ class SimulatedDrive(PositionLoop):
 
     def _build_pdo_layouts(self) -> None:
         self.rpdo_layouts, self.tpdo_layouts = {}, []
+        self.rpdo_watch.reset()
         for k in range(N_PDO):
             rpdo = pdo_layout(self.local, 0x1400 + k, 0x1600 + k)
             if rpdo is not None:
@@ -325,6 +329,7 @@ class SimulatedDrive(PositionLoop):
                 del self.local.data_store[index]
         self._od_cache.clear()
         self.master_watch.reset()
+        self.rpdo_watch.reset()
         self.rpdo_layouts, self.tpdo_layouts = {}, []
         self.pending_target = None
         self.pending_outputs = None
@@ -438,8 +443,12 @@ class SimulatedDrive(PositionLoop):
         """Another node's heartbeat (the master's: consumed per 0x1016, sim_drive_connection.py)."""
         connection.on_heartbeat(self, producer, now, send)
 
+    def rpdo_received(self, cob_id: int, now: float, send: Callable[[int, bytes], None]) -> None:
+        """An RPDO taken (on_rpdo) at bus time `now`: its deadline monitoring (sim_drive_connection)."""
+        connection.on_rpdo(self, cob_id, now, send)
+
     def supervise(self, now: float, send: Callable[[int, bytes], None]) -> None:
-        """The drive's timers at `now` without a SYNC (the heartbeat consumer and its reaction)."""
+        """The drive's timers at `now` without a SYNC (heartbeat consumer, RPDO deadlines, their reaction)."""
         if self.nmt_state != NMT_BOOTUP:
             connection.supervise(self, now, send)
 

@@ -19,6 +19,14 @@ consumer of CiA 301 and the abort connection option of CiA 402.
 - A heartbeat heard again after the event clears the communication error (EMCY 0x0000 when no error is
   left); the reaction itself stays (a fault waits for a fault reset, a quick stop has ended disabled).
 
+RPDO deadline monitoring (CiA 301, the event timer 0x1400+n:05 of an RPDO, in ms; 0 off) works the same
+way: monitoring of an RPDO starts with its first reception after NMT start (the layouts are read then);
+one not received again within its time is an RPDO timeout, EMCY 0x8250 with the communication error
+bits, then the same reaction 0x6007 (this drive's choice: CiA 402 lists the heartbeat and bus-off for
+0x6007; drives apply it to an RPDO timeout too, or fault). The RPDO heard again clears the error as a
+heartbeat does. It is what stops a drive whose master still sends SYNC and its heartbeat but no
+setpoints.
+
 The NMT reaction to a communication error (0x1029) is not modelled: the drive keeps its NMT state.
 """
 from __future__ import annotations
@@ -28,9 +36,12 @@ from typing import Callable
 from . import cia402, emcy
 from .cia402 import State
 
+NMT_OPERATIONAL = 0x05  # CiA 301's code of the state (sim_drive's too): PDOs, and their deadlines, only there
+
 CONSUMER_HEARTBEAT_TIME = 0x1016
 CONSUMER_ENTRIES = 4  # 0x1016:01..04 in the simulated drive's dictionary (sim_drive_od.py)
 HEARTBEAT_EVENT = 0x8130  # EMCY: life guard error or heartbeat error (CiA 301)
+RPDO_TIMEOUT = 0x8250     # EMCY: RPDO timeout (CiA 301 deadline monitoring)
 ERROR_GENERIC, ERROR_COMMUNICATION = 0x01, 0x10  # error register 0x1001 bits 0 and 4
 ABORT_NONE, ABORT_FAULT, ABORT_DISABLE_VOLTAGE, ABORT_QUICK_STOP = 0, 1, 2, 3
 # States whose motion the drive brakes itself on its quick stop ramp (its targets ignored).
@@ -80,6 +91,58 @@ class HeartbeatConsumer:
         return first
 
 
+class RpdoDeadlines:
+    """One drive's RPDO deadline monitoring: when each RPDO with an event timer was last received, on the
+    drive's clock."""
+
+    def __init__(self) -> None:
+        self.heard: dict[int, float] = {}  # COB-ID -> last reception
+        self.failed: set[int] = set()
+        self.events = 0
+
+    def reset(self) -> None:
+        """Boot, NMT start (the layouts are read again): monitoring starts at the next reception."""
+        self.heard.clear()
+        self.failed.clear()
+
+    def deadline(self, drive) -> tuple[int, float] | None:
+        """(COB-ID, when its event timer runs out) of the first to run out, or None."""
+        first = None
+        for cob_id, last in self.heard.items():
+            layout = drive.rpdo_layouts.get(cob_id)
+            if layout is None or not layout.deadline or cob_id in self.failed:
+                continue
+            if first is None or last + layout.deadline < first[1]:
+                first = (cob_id, last + layout.deadline)
+        return first
+
+
+def on_rpdo(drive, cob_id: int, now: float, send: Callable[[int, bytes], None]) -> None:
+    """An RPDO received at bus time `now` (its values taken): its deadline starts again."""
+    layout = drive.rpdo_layouts.get(cob_id)
+    if layout is None or not layout.deadline:
+        return
+    watch = drive.rpdo_watch
+    if cob_id not in watch.failed:
+        supervise(drive, now, send)  # one that comes after its deadline without a check in between
+    watch.heard[cob_id] = drive_time(drive, now)
+    if cob_id in watch.failed:
+        watch.failed.discard(cob_id)
+        _clear_communication_error(drive, send)
+
+
+def _clear_communication_error(drive, send: Callable[[int, bytes], None]) -> None:
+    """Every monitored producer and RPDO heard again: the communication error clears (EMCY 0x0000 when
+    no error is left)."""
+    if drive.master_watch.failed or drive.rpdo_watch.failed or not drive.error_register & ERROR_COMMUNICATION:
+        return
+    drive.error_register &= ~ERROR_COMMUNICATION
+    if drive.state != State.FAULT:
+        drive.error_register &= ~ERROR_GENERIC
+    if drive.error_register == 0:
+        send(0x80 + drive.node_id, emcy.encode(0x0000, 0))
+
+
 def drive_time(drive, now: float) -> float:
     """The drive's own clock at bus time `now` (see the module docstring)."""
     if drive.lockstep:
@@ -100,12 +163,7 @@ def on_heartbeat(drive, producer: int, now: float, send: Callable[[int, bytes], 
     consumer.heard[producer] = when
     if producer in consumer.failed:
         consumer.failed.discard(producer)
-        if not consumer.failed and drive.error_register & ERROR_COMMUNICATION:
-            drive.error_register &= ~ERROR_COMMUNICATION
-            if drive.state != State.FAULT:
-                drive.error_register &= ~ERROR_GENERIC
-            if drive.error_register == 0:
-                send(0x80 + drive.node_id, emcy.encode(0x0000, 0))
+        _clear_communication_error(drive, send)
 
 
 def supervise(drive, now: float, send: Callable[[int, bytes], None]) -> None:
@@ -113,9 +171,15 @@ def supervise(drive, now: float, send: Callable[[int, bytes], None]) -> None:
     ramp of a reaction under way when no SYNC drives the loop (the master gone)."""
     when = drive_time(drive, now)
     deadline = drive.master_watch.deadline(drive)
-    if deadline is not None and when > deadline[1]:
+    rpdo_deadline = drive.rpdo_watch.deadline(drive) if drive.nmt_state == NMT_OPERATIONAL else None
+    if deadline is not None and when > deadline[1] and (rpdo_deadline is None or deadline[1] <= rpdo_deadline[1]):
         producer, at = deadline
         lose_master(drive, producer, at if not drive.lockstep else now, now, send)
+    elif rpdo_deadline is not None and when > rpdo_deadline[1]:
+        cob_id, at = rpdo_deadline
+        drive.rpdo_watch.failed.add(cob_id)
+        drive.rpdo_watch.events += 1
+        communication_event(drive, RPDO_TIMEOUT, at if not drive.lockstep else now, now, send)
     elif drive.master_lost and drive.state in RAMPING and not drive.lockstep and drive.last_sync_time is not None \
             and now - drive.last_sync_time > drive.interpolation_period:
         run_reaction(drive, now)
@@ -127,11 +191,21 @@ def lose_master(drive, producer: int, at: float, now: float, send: Callable[[int
     consumer = drive.master_watch
     consumer.failed.add(producer)
     consumer.events += 1
+    communication_event(drive, HEARTBEAT_EVENT, at, now, send)
+
+
+def communication_event(drive, code: int, at: float, now: float, send: Callable[[int, bytes], None]) -> None:
+    """A communication error `code` (heartbeat event, RPDO timeout) that happened at `at` (the drive's
+    clock), found at `now`: the loop up to `at`, the EMCY, the reaction of 0x6007, then its ramp up to `now`.
+    One communication error at a time: another monitor that runs out while one's error stands (a frozen
+    master: its heartbeat, then its RPDOs) adds nothing, the reaction under way runs on."""
+    if drive.error_register & ERROR_COMMUNICATION:
+        return
     if not drive.lockstep:
         drive.advance_physics(at)  # the last setpoints up to the instant the timer ran out
     drive.error_register |= ERROR_GENERIC | ERROR_COMMUNICATION
-    drive.last_emcy_code = HEARTBEAT_EVENT
-    send(0x80 + drive.node_id, emcy.encode(HEARTBEAT_EVENT, drive.error_register))
+    drive.last_emcy_code = code
+    send(0x80 + drive.node_id, emcy.encode(code, drive.error_register))
     action = drive._od(cia402.ABORT_CONNECTION_OPTION)  # noqa: SLF001
     moving = drive.state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
     if action == ABORT_FAULT:

@@ -137,6 +137,7 @@ class _PdoLayout:
     cob_id: int
     entries: list  # [(index, struct format)]
     size: int
+    deadline: float = 0.0  # s, an RPDO's event timer (deadline monitoring, sim_drive_connection); 0 off
     codec: struct.Struct = field(init=False, repr=False)  # the whole frame at once (runs at every SYNC)
 
     def __post_init__(self) -> None:
@@ -171,4 +172,5 @@ def pdo_layout(local, comm_index: int, map_index: int) -> _PdoLayout | None:
         index = local.sdo[map_index][sub].raw >> 16
         entries.append((index, MAPPABLE[index][0]))
     size = sum(struct.calcsize(fmt) for _, fmt in entries)
-    return _PdoLayout(cob_id & 0x7FF, entries, size)
+    deadline = local.sdo[comm_index][5].raw / 1000.0 if 0x1400 <= comm_index < 0x1600 else 0.0
+    return _PdoLayout(cob_id & 0x7FF, entries, size, deadline)

@@ -306,6 +306,9 @@ class SimulatedDriveSet:
                 with drive.lock:
                     if not drive.on_rpdo(cob_id, data, sent):
                         self.bad_frames += 1
+                    else:
+                        drive.rpdo_received(cob_id, time.monotonic() if sent is None else sent,
+                                            self._sender(timestamp, sent))
                 return
         if cob_id - node_id == 0x700 and node_id not in self.drives and len(data) == 1:
             # another node's heartbeat (the master's): the drives consume it (0x1016), as received
