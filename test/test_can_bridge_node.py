@@ -274,9 +274,11 @@ def test_bus_status_says_what_the_bus_does_now_under_the_nodes_full_name(bridge_
     assert bus().message.startswith("holding")
 
 
-# Once in a CI run on a host stealing 20 % of the CPU (2026-12-25 04:40), the bus process latched "receive
-# thread has not caught up with the bus for more than 1.0 s" after the SIGCONT and stayed ERROR; not seen
-# in 9 runs here since, 5 of them beside two busy loops. A defect fails every attempt.
+# Once in a CI run (2026-12-25 04:40) the bus process latched "receive thread has not caught up with the
+# bus for more than 1.0 s" after the SIGCONT and stayed ERROR: the SIGSTOP had come between the SYNC loop's
+# wake-up and its judgement (fixed, and made deterministic in test_drives_bus's
+# test_a_process_stall_after_the_sync_loop_woke_fakes_no_blind_receive_thread). Still retried for its
+# bounds on a loaded host (diagnostics within 4 s); a defect fails every attempt.
 @pytest.mark.flaky(reruns=2)
 def test_a_frozen_bus_process_is_an_error_in_diagnostics_while_it_lasts(bridge_node):
     """The bus process stopped (SIGSTOP): /diagnostics says so within a few of its periods, and goes on

@@ -378,6 +378,24 @@ def test_a_starved_receive_thread_fakes_no_heartbeat_or_tpdo_loss():
         assert all(master.snapshot()["heartbeat_ok"])
 
 
+def test_a_process_stall_after_the_sync_loop_woke_fakes_no_blind_receive_thread():
+    """The whole bus process stopped between the SYNC loop's wake-up (where it accounts for stalls) and
+    its judgement: the judgement is of the wake-up's time, the next tick counts the stop as a stall. Made
+    here by holding the master's lock past RECEIVE_BLIND_LIMIT: the SYNC thread has woken and waits
+    for it, the receive thread waits for it with a drive's heartbeat (as every thread of a stopped
+    process waits). Before: 'receive thread has not caught up' latched after the stop (seen in CI once,
+    after a SIGSTOP of the bus process)."""
+    from par4_ros.drives.supervision import RECEIVE_BLIND_LIMIT
+
+    with bridge(enable=True) as (master, sims):
+        ticks = master._tick
+        with master.lock:
+            time.sleep(RECEIVE_BLIND_LIMIT + 0.5)
+        assert wait_until(lambda: master._tick > ticks + 50, 5.0)
+        assert not any("receive thread" in cause for cause in master.faults), master.faults
+        assert master.stats.stalls and max(master.stats.stalls) > RECEIVE_BLIND_LIMIT  # seen as a stall
+
+
 def test_a_receive_thread_that_stays_blind_latches_one_fault():
     """A receive thread starved past RECEIVE_BLIND_LIMIT: one latched cause, not a new text (with the
     blind time in it) every tick."""

@@ -258,7 +258,7 @@ class StreamingMixin:
                     # The RPDOs waiting in the drives were sent for the first missed SYNC: fresh ones for
                     # this SYNC first (a synchronous RPDO takes the last value received before it).
                     self._send_catch_up(start + (k + 1) * period)
-                self._tick_once(start + (k + 2) * period, scheduled=start + k * period)
+                self._tick_once(start + (k + 2) * period, scheduled=start + k * period, awake=now)
             except Exception as error:  # never let the loop die: stop the drives instead
                 self.fault(f"internal error in the SYNC loop: {error!r}")
             k += 1
@@ -339,14 +339,18 @@ class StreamingMixin:
         return [min(max(round(1000.0 * direction * tau / rated), INT16_MIN), INT16_MAX)
                 for tau, (direction, rated) in zip(values, self._tx_torque)]
 
-    def _tick_once(self, evaluation_time: float, scheduled: float | None = None) -> None:
+    def _tick_once(self, evaluation_time: float, scheduled: float | None = None, awake: float | None = None) -> None:
         """One SYNC period: SYNC, safety, setpoints, RPDOs. evaluation_time: when the drives reach the
-        targets sent now; scheduled: when this SYNC was due."""
+        targets sent now; scheduled: when this SYNC was due; awake: when the SYNC loop woke for it and
+        accounted for the stalls of this process up to then."""
         with self.lock:
             self._tick += 1  # before the SYNC goes out: TPDOs answering it carry this tick
             self.stats.ticks += 1
-            # Safety first, on what answered the previous SYNCs (before this SYNC's answers arrive).
-            for cause in self._present_causes(self.clock()):
+            # Safety first, on what answered the previous SYNCs (before this SYNC's answers arrive). Judged
+            # at the loop's wake-up: a stall of this process after it (a SIGSTOP, a host that took the CPU
+            # between the two clock reads) is no silence of the receive thread; the next tick sees it as a
+            # stall. (Judged on the clock now, the receive thread was found blind after one such stop.)
+            for cause in self._present_causes(self.clock() if awake is None else awake):
                 self._latch(cause)
             # As late as possible before the send: this is the drives' measurement instant too.
             stamp = self.clock()
