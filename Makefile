@@ -14,7 +14,7 @@ run: setup
 	@$(ENV) par4_sim --job $(JOB) --cycles $(CYCLES) --picks $(PICKS)
 
 test: setup
-	@$(ENV) python -m pytest test -q -p no:cacheprovider
+	@$(ENV) python -m pytest test -q -rsR -p no:cacheprovider
 
 bench: setup
 	@$(ENV) par4_bench --output bench.json
