@@ -171,6 +171,37 @@ def test_every_piece_the_stop_included_goes_out_the_transport_margin_ahead_of_it
         [(piece.kind, round(piece.start - at, 4)) for at, piece in sent]
 
 
+def test_a_cancel_whose_stop_planning_ate_its_margin_is_planned_again_from_further_ahead(settings, monkeypatch):
+    """On a loaded machine the stop's plans and checks can take most of the transport margin: a stop
+    sent then reaches the bridge after its start, is refused, and the bridge quick-stops (seen under
+    load). Here every check after the cancel takes 0.1 s of the clock: the stop planned 0.15 s ahead is
+    ready 0.2 s later, so it is planned again from 0.35 s ahead and goes out with the margin left."""
+    line, execution = make_line(settings)
+    sent = []
+    send = line.send
+    line.send = lambda piece: (sent.append((line.t, piece)), send(piece))
+    line.cancel_at = line.t + settings.timing["start_delay"] + 2.5 * 0.3
+    check = settings.checker.check
+
+    def slow_after_the_cancel(trajectory):
+        if line.t >= line.cancel_at:
+            line.sleep(0.1)
+        return check(trajectory)
+    monkeypatch.setattr(settings.checker, "check", slow_after_the_cancel)
+    warnings = []
+    monkeypatch.setattr(execution.logger, "warning", warnings.append)
+    _, outcome, _ = run_cycles(settings, line, execution, 50)
+    assert outcome.code == Code.CANCELED, outcome.message
+    at, stop = sent[-1]
+    assert stop.kind == "stop"
+    assert stop.start - at >= 0.5 * settings.timing["start_delay"], stop.start - at
+    assert any("stop planned again" in w for w in warnings), warnings
+    # it joins the motion it replaced without a jump, from where it takes over
+    t = np.arange(stop.start - 0.02, stop.start + 0.02, 1e-4)
+    q = np.array([line.commanded(x) for x in t])
+    assert np.max(np.abs(np.diff(q, axis=0))) < 30.0 * 1e-4 * 1.5
+
+
 def test_a_fault_stop_takes_over_with_the_short_lead_a_cancel_with_the_transport_margin(settings):
     """A tracking fault (a joint that stops following mid-run) stops min(50 ms, start_delay) ahead of when
     it is decided: following the plan the whole transport margin longer after a fault is the wrong

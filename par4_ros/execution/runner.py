@@ -136,6 +136,7 @@ def finite_nonnegative(name: str, value: float) -> float:
 DRIVE_STATE_GRACE = 0.3     # s a new goal waits for drive_states to report the drives enabled
 FIRST_STATE_WAIT = 5.0      # s a goal waits for the first joint_states after the node started
 STOP_SETTLE_MARGIN = 0.5    # s after a stop's planned end that a failed or canceled goal waits to settle
+STOP_REPLANS = 2            # times a cancel's stop is planned again when its planning ate half its lead
 
 
 class Execution:
@@ -288,7 +289,30 @@ class Execution:
             lead = min(0.05, settings.timing["start_delay"])
         else:
             lead = settings.timing["start_delay"]
-        t_stop = self.now() - timeline.delay + lead  # plan time
+        # Planned from `lead` ahead. A cancel's stop whose planning took more than half of that (a loaded
+        # machine: up to three plans and checks) is planned again from further ahead by what it took, so
+        # it still reaches the bridge before its start; STOP_REPLANS times at most, then it goes as it is
+        # (late: the bridge quick-stops, the safe result). A fault's stop is never moved later.
+        replans = 0 if fault else STOP_REPLANS
+        for attempt in range(replans + 1):
+            planning_started = self.now()
+            t_stop = planning_started - timeline.delay + lead  # plan time
+            trajectory = self._stop_trajectory(timeline, settings, t_stop)
+            plan = settings.checker.check(trajectory)
+            spent = self.now() - planning_started
+            if spent <= 0.5 * lead or attempt == replans:
+                break
+            self.logger.warning(f"stop planned again from further ahead: its planning took {spent:.3f} s of "
+                                f"its {lead:.3f} s lead")
+            lead += spent
+        timeline.truncate(t_stop)
+        stop = timeline.add(self.make_piece("stop", t_stop, trajectory, plan, settings))
+        self.send(stop)
+        self.logger.info(f"stopping ({reason}): {stop.duration:.3f} s from t = {t_stop:.3f}")
+        return stop
+
+    def _stop_trajectory(self, timeline: Timeline, settings: Settings, t_stop: float):
+        """The jerk-limited stop of the timeline from plan time t_stop (a hold where it is not moving)."""
         piece = timeline.piece_at(t_stop)
         if piece is None or t_stop >= timeline.end:
             # Not moving yet, or already done: hold where the command rests (replaces what is queued).
@@ -321,12 +345,7 @@ class Execution:
                         break
                 if trajectory is None:  # the plan itself reaches rest sooner (or the stop failed): finish it
                     trajectory = Tail(piece.trajectory, local)
-        plan = settings.checker.check(trajectory)
-        timeline.truncate(t_stop)
-        stop = timeline.add(self.make_piece("stop", t_stop, trajectory, plan, settings))
-        self.send(stop)
-        self.logger.info(f"stopping ({reason}): {stop.duration:.3f} s from t = {t_stop:.3f}")
-        return stop
+        return trajectory
 
     def abandon(self, timeline: Timeline, settings: Settings, now: float) -> None:
         """The drives no longer play this timeline (the bridge refused a piece of it and quick-stopped a
