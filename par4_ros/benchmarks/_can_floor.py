@@ -207,6 +207,26 @@ def _steal_and_total() -> tuple[int, int]:
     return (values[7] if len(values) > 7 else 0), sum(values[:8])
 
 
+def cpu_steal_and_total(cpu: int) -> tuple[int, int] | None:
+    """(steal, all) jiffies of one CPU so far (/proc/stat's cpuN line), None where it is not listed."""
+    try:
+        with open("/proc/stat", encoding="ascii") as stat:
+            for line in stat:
+                if line.startswith(f"cpu{cpu} "):
+                    values = [int(v) for v in line.split()[1:]]
+                    return (values[7] if len(values) > 7 else 0), sum(values[:8])
+    except OSError:
+        pass
+    return None
+
+
+def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """The hypervisor's share of a CPU's time between two cpu_steal_and_total readings."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return 100.0 * (after[0] - before[0]) / (after[1] - before[1])
+
+
 def stall_probe(seconds: float = 10.0) -> dict | None:
     """Run the probe (see the module docstring); None if it could not run at all."""
     with tempfile.TemporaryDirectory(prefix="par4_probe_") as directory:

@@ -29,7 +29,7 @@ import numpy as np
 from ..drives import factory
 from ..model import Par4Model
 from . import Figure
-from ._can_floor import PROBE_PRIORITY, FloorTwin, machine_figures
+from ._can_floor import PROBE_PRIORITY, FloorTwin, cpu_steal_and_total, machine_figures, steal_percent
 
 
 def _seconds() -> float:
@@ -282,6 +282,7 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
             floor = FloorTwin(period, window, PROBE_PRIORITY + 1, cpu=params["realtime_cpu"], grid=origin)
         start = bus.stats
         bus.sims.backlog()  # (from now on)
+        steal_before = cpu_steal_and_total(params["realtime_cpu"])  # the bus process's CPU, over the window
         twin_ends = time.monotonic() + window
         # the plan's time 0 (a little ahead: its first piece must not be late)
         began = time.monotonic() + 2 * PIECE_AHEAD
@@ -298,6 +299,7 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
             time.sleep(0.001)
         end = bus.stats
         drives_lag, _ = bus.sims.backlog()  # over the same window
+        steal = steal_percent(steal_before, cpu_steal_and_total(params["realtime_cpu"]))
         while time.monotonic() < began + info["cycles_end"] + 0.2 + bus.player.stream_delay:
             time.sleep(0.05)
         feeder.stop()
@@ -344,7 +346,7 @@ def bus_process_stream(period: float, seconds: float, stall: float = 0.1, extrap
             "accel_planned_estimated": planned_est, "jerk_planned_estimated": planned_jerk_est,
             "accel_peak_at": when - began, "extrapolated": extrapolated, "buffered": buffered,
             "drive_mode": drive_mode, "lead_ms": params.get("ip_buffer_lead", 0.0) * 1e3, "cycles": info["count"],
-            "drives_lag_ms": drives_lag * 1e3, "refused": refused,
+            "drives_lag_ms": drives_lag * 1e3, "refused": refused, "steal_percent": steal,
             "cycle_s": info["duration"], "limits": info["limits"]}
 
 
@@ -526,7 +528,9 @@ def run() -> list[Figure]:
                               "goal <= floor + 0.1; lateness of served SYNC ticks. " + note))
         figures.append(Figure(f"can_{label}_missed", float(result["missed"]), "periods",
                               "goal <= floor + 2; SYNC periods skipped because the loop woke more than a period late "
-                              f"(the simulated drives' own thread at most {result['drives_lag_ms']:.1f} ms behind the bus)"
+                              f"(the simulated drives' own thread at most {result['drives_lag_ms']:.1f} ms behind the bus"
+                              + (f"; hypervisor steal on its CPU {result['steal_percent']:.1f} % meanwhile"
+                                 if result.get("steal_percent") is not None else "") + ")"
                               + (f"; {result['refused']}" if result["refused"] else "")))
         figures.append(Figure(f"can_{label}_inprocess_missed", float(reference["missed"]), "periods",
                               f"the reference layout (one process), same seconds, same priority, run after the "
