@@ -228,3 +228,22 @@ def test_an_answer_outside_a_sync_is_stamped_as_sent_too():
         assert codes.count(0x0000) == len(sims.drives), codes
         stamps = [m.timestamp for m in frames]
         assert stamps == sorted(stamps), [(hex(m.arbitration_id), m.timestamp) for m in frames]
+
+
+def test_an_sdo_answer_handled_late_is_stamped_just_after_its_request():
+    """The SDO server's answers (canopen's) are stamped as the drives' other answers: a request that
+    waited HELD s for the drives' thread is answered ANSWER_DELAY after it went on the bus, not when the
+    thread got to it (the master would otherwise take the bus as read up to then: its receive horizon)."""
+    with wall_clock_drives() as (sims, probe):
+        received(probe)
+        node_id = min(sims.drives)
+        request = bytes([0x40, 0x41, 0x60, 0x00, 0, 0, 0, 0])  # upload 0x6041:00 (statusword)
+        with drives_held(sims):
+            probe.send_frame(0x600 + node_id, request)
+            asked = time.time()  # (the virtual bus stamps a frame with the wall clock as it is sent)
+            time.sleep(HELD)
+        assert sims.drain()
+        answers = [m for m in received(probe) if m.arbitration_id == 0x580 + node_id]
+        assert len(answers) == 1 and answers[0].data[0] == 0x4B, answers  # expedited upload, 2 bytes
+        assert answers[0].timestamp - asked < ANSWER_DELAY + 2e-3, answers[0].timestamp - asked  # not HELD later
+        assert answers[0].timestamp >= asked - 1e-3

@@ -24,6 +24,20 @@ __all__ = ["ANSWER_DELAY", "SimulatedDriveSet", "send_garbage"]
 ANSWER_DELAY = 20e-6
 
 
+class _StampedAnswers:
+    """What canopen's Network sends the SDO server's answers through: the drive set's send, stamped
+    ANSWER_DELAY after the request went on the bus (never in the future) where the drives' thread
+    handled it late, as _sender stamps the other answers; None: now."""
+
+    def __init__(self, drive_set: "SimulatedDriveSet"):
+        self._drive_set = drive_set
+        self.stamp: float | None = None  # set by the drives' thread around each request it hands canopen
+
+    def send(self, msg: can.Message, timeout=None) -> None:
+        stamp = self.stamp
+        self._drive_set.send(msg.arbitration_id, bytes(msg.data), None if stamp is None else min(stamp, time.time()))
+
+
 class SimulatedDriveSet:
     """All simulated drives of one bus, with one heartbeat thread.
 
@@ -38,8 +52,8 @@ class SimulatedDriveSet:
     leaves the CPU (in the bus process one real-time priority below SYNC, bus_process.realtime_setup).
     What a drive's hardware stamps, the thread takes from the frame, not from when it got to it: a
     SYNC's instant (the loop locks to it and samples the arm there) and a heartbeat's (the consumer
-    of 0x1016); the answers to a SYNC (TPDOs, heartbeats due) carry the instant the drive would have
-    put them on the bus, ANSWER_DELAY after the SYNC, so the master pairs them with that SYNC however
+    of 0x1016); the answers to a SYNC (TPDOs, heartbeats due), and to an SDO request, carry the instant
+    the drive would have put them on the bus, ANSWER_DELAY after the SYNC (the request), so the master pairs them with that SYNC however
     late the thread ran (DriveMaster._answered_sync)."""
 
     def __init__(self, drives: Sequence[SimulatedDrive], channel: str, interface: str = "virtual",
@@ -60,7 +74,10 @@ class SimulatedDriveSet:
         with channels_lock:
             self.bus.channel[self.bus.channel.index(self.bus.queue)] = receiver
             self.bus.queue = receiver
-        self.network = canopen.Network(self.bus)
+        # The SDO server's answers (canopen sends them through its Network's bus) are stamped as the other
+        # answers of the drives' thread are (see _sender).
+        self._sdo_answers = _StampedAnswers(self)
+        self.network = canopen.Network(self._sdo_answers)
         for drive in drives:
             self.network.add_node(drive.local)
             # NMT and heartbeat are ours (for fault injection); canopen keeps only the SDO server.
@@ -299,7 +316,11 @@ class SimulatedDriveSet:
                 self.bad_frames += 1
                 return
             with self.drives[node_id].lock:
-                self.network.notify(cob_id, bytearray(data), timestamp)
+                self._sdo_answers.stamp = None if sent is None else timestamp + ANSWER_DELAY
+                try:
+                    self.network.notify(cob_id, bytearray(data), timestamp)
+                finally:
+                    self._sdo_answers.stamp = None
             return
         for drive in self.drives.values():
             if cob_id in drive.rpdo_layouts:
