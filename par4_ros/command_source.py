@@ -73,7 +73,8 @@ class Decision:
     publisher: str        # fully qualified node name, or "unknown publisher <gid>"
     reason: str           # why refused ("" when accepted)
     first_from_publisher: bool = False  # the first refusal of this publisher (log it once)
-    node: str = ""        # the publisher's fully qualified node, "" where the graph does not name it
+    node: str = ""        # the publisher's fully qualified node; "" where the graph does not name it, or
+                          # (refused) where it is a source's name: an impostor, or a second node of it
 
 
 @dataclass
@@ -152,6 +153,10 @@ class SourceArbiter:
     def knows(self, gid: bytes) -> bool:
         return any(same_gid(gid, e.gid) for e in self._endpoints)
 
+    def listed_unnamed(self, gid: bytes) -> bool:
+        """The graph lists this publisher, but not yet with its node's name (see names)."""
+        return any(same_gid(gid, e.gid) and UNKNOWN_NODE_NAME in e.node for e in self._endpoints)
+
     def names(self, gid: bytes) -> bool:
         """The graph lists this publisher with its node's name. A publisher's endpoint is discovered
         before its node's name (that comes on a topic of its own): a source that publishes at once
@@ -179,7 +184,10 @@ class SourceArbiter:
             reason = f"not a command source (allowed: {', '.join(self._allowed)})"
         count = self.refused.get(publisher, 0) + 1
         self.refused[publisher] = count
-        node = endpoint.node if endpoint is not None and UNKNOWN_NODE_NAME not in endpoint.node else ""
+        # The node only where the graph names it and it is not a source's name (an impostor's answer must
+        # not read as the source's own: its sender would take the refusal for its own piece's)
+        node = endpoint.node if endpoint is not None and UNKNOWN_NODE_NAME not in endpoint.node \
+            and endpoint.node not in self._allowed else ""
         return Decision(False, publisher, reason, first_from_publisher=count == 1, node=node)
 
     @property
@@ -196,6 +204,45 @@ class SourceArbiter:
             "foreign_publishers": ", ".join(f"{p} ({n})" for p, n in sorted(self.refused.items())) or "none",
             "problem": "; ".join(r for reasons in self._impostors.values() for r in reasons) or "none",
         }
+
+
+class SenderLookup:
+    """When a message's sender is looked up in the ROS graph again before it is judged.
+
+    A publisher's endpoint is discovered before its node's name (SourceArbiter.names). A sender the
+    graph does not name yet: the graph is read again at its first message, and at most every
+    `refresh_interval` for its later ones; one the graph lists unnamed is waited for (wait_until_named,
+    `timeout` at most), once per publisher and only where `may_wait()` says so: the wait holds the thread
+    that takes the messages, so not while a stream plays (its next pieces would queue behind the wait
+    and come late). A publisher absent from the graph (gone already, or not discovered) is not waited for."""
+
+    def __init__(self, refresh: Callable[[], None], timeout: float = GRAPH_CATCH_UP_S, refresh_interval: float = 0.05,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+        self.refresh, self.timeout, self.refresh_interval = refresh, timeout, refresh_interval
+        self.clock, self.sleep = clock, sleep
+        self._seen: set[bytes] = set()
+        self._waited: set[bytes] = set()
+        self._last_refresh = -float("inf")
+        self.waits = 0  # waits so far (a test's count)
+
+    def settle(self, gid: bytes, names: Callable[[bytes], bool], listed_unnamed: Callable[[bytes], bool],
+               may_wait: Callable[[], bool]) -> bool:
+        """Look `gid` up as said above; True if the graph names it now."""
+        if names(gid):
+            return True
+        first = gid not in self._seen
+        self._seen.add(gid)
+        now = self.clock()
+        if first or now - self._last_refresh >= self.refresh_interval:
+            self._last_refresh = now
+            self.refresh()
+            if names(gid):
+                return True
+        if gid in self._waited or not listed_unnamed(gid) or not may_wait():
+            return False
+        self._waited.add(gid)
+        self.waits += 1
+        return wait_until_named(lambda: names(gid), self.refresh, self.timeout, self.clock, self.sleep)
 
 
 def wait_until_named(named: Callable[[], bool], refresh: Callable[[], None], timeout: float = GRAPH_CATCH_UP_S,

@@ -105,12 +105,17 @@ def attack(args) -> int:
     if not spin_until(intruder, lambda: all(p.get_subscription_count() > 0 for p in publishers.values()), 10.0):
         print("no subscriber of joint_trajectory", flush=True)
         return 1
+    # The bridge's answers, as a sender reads them (its NOT_A_SOURCE refusals among them): subscribed and
+    # matched before anything is sent (an answer published before the match is not delivered).
+    answers = []
+    results = f"{ns.rstrip('/')}/joint_trajectory_results"
+    intruder.create_subscription(TrajectoryResult, results, answers.append,
+                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    if not spin_until(intruder, lambda: intruder.count_publishers(results) > 0, 10.0):
+        print("no publisher of joint_trajectory_results", flush=True)
+        return 1
     measured = from_measured(intruder, args.amplitude, f"{ns.rstrip('/')}/joint_states")
     recorded = from_bag(args.bag)
-    # The bridge's answers, as a sender reads them (its NOT_A_SOURCE refusals among them).
-    answers = []
-    intruder.create_subscription(TrajectoryResult, f"{ns.rstrip('/')}/joint_trajectory_results", answers.append,
-                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
     print("publishing", flush=True)
     publish(intruder, publishers["intruder"], [measured] * args.count, 0.1)
     publish(nodes["player"], publishers["player"], recorded, 0.1)

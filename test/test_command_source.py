@@ -1,8 +1,8 @@
 """Command source arbitration and caller rules (par4_ros.command_source, no ROS)."""
 import pytest
 
-from par4_ros.command_source import (GRAPH_CATCH_UP_S, CallerRules, Endpoint, SourceArbiter, normalize_gid, qualify,
-                                     same_gid, wait_until_named)
+from par4_ros.command_source import (GRAPH_CATCH_UP_S, CallerRules, Endpoint, SenderLookup, SourceArbiter, normalize_gid,
+                                     qualify, same_gid, wait_until_named)
 
 OWN = bytes.fromhex("010f78fde448016a0000000000002603")
 PLAYER = bytes.fromhex("010f78fd11111111000000000000aa03")
@@ -77,6 +77,64 @@ def test_a_publisher_that_stays_unnamed_is_refused_after_the_wait():
     decision = arbiter.decide(OWN)
     assert not decision.accepted and decision.publisher.startswith("unnamed publisher")
     assert "not named its node" in decision.reason
+
+
+class FakeGraph:
+    """A graph that lists `gid` unnamed until `named_after` refreshes, on a clock of its own."""
+
+    def __init__(self, arbiter, gid, named_after=None, listed=True):
+        self.arbiter, self.gid, self.named_after, self.listed = arbiter, gid, named_after, listed
+        self.refreshes, self.now = 0, 0.0
+
+    def refresh(self):
+        self.refreshes += 1
+        named = self.named_after is not None and self.refreshes > self.named_after
+        endpoints = [Endpoint("/trajectory" if named else UNNAMED, self.gid)] if self.listed else []
+        self.arbiter.update(endpoints)
+
+    def sleep(self, seconds):
+        self.now += seconds
+
+    def lookup(self):
+        return SenderLookup(self.refresh, clock=lambda: self.now, sleep=self.sleep)
+
+    def settle(self, lookup, may_wait=True):
+        return lookup.settle(self.gid, self.arbiter.names, self.arbiter.listed_unnamed, lambda: may_wait)
+
+
+def test_the_sender_lookup_waits_for_a_listed_unnamed_sender_once_and_only_while_it_may():
+    arbiter = SourceArbiter(["trajectory"], "/")
+    graph = FakeGraph(arbiter, OWN, named_after=5)
+    lookup = graph.lookup()
+    assert not graph.settle(lookup, may_wait=False) and graph.refreshes == 1 and lookup.waits == 0  # a stream plays
+    assert graph.settle(lookup) and lookup.waits == 1 and arbiter.decide(OWN).accepted
+    # one that stays unnamed: waited for once, then only looked up again (every 50 ms at most)
+    arbiter, stranger = SourceArbiter(["trajectory"], "/"), FakeGraph(None, PLAYER)
+    stranger.arbiter = arbiter
+    lookup = stranger.lookup()
+    assert not stranger.settle(lookup) and lookup.waits == 1
+    assert GRAPH_CATCH_UP_S <= stranger.now < GRAPH_CATCH_UP_S + 0.05
+    refreshes, waited_until = stranger.refreshes, stranger.now
+    assert not stranger.settle(lookup) and stranger.refreshes == refreshes + 1 and stranger.now == waited_until
+    assert not stranger.settle(lookup) and stranger.refreshes == refreshes + 1  # within 50 ms: not again
+    stranger.now += 0.05
+    assert not stranger.settle(lookup) and stranger.refreshes == refreshes + 2 and lookup.waits == 1
+
+
+def test_the_sender_lookup_does_not_wait_for_a_publisher_the_graph_does_not_list():
+    arbiter = SourceArbiter(["trajectory"], "/")
+    graph = FakeGraph(arbiter, PLAYER, listed=False)  # gone already, or never discovered
+    lookup = graph.lookup()
+    assert not graph.settle(lookup) and graph.refreshes == 1 and lookup.waits == 0 and graph.now == 0.0
+
+
+def test_an_impostors_refusal_does_not_carry_the_sources_name_as_its_node():
+    arbiter = SourceArbiter(["trajectory"], "/")
+    arbiter.update([Endpoint("/trajectory", OWN)])
+    arbiter.update([Endpoint("/trajectory", OWN), Endpoint("/trajectory", IMPOSTOR), Endpoint("/robot2/x", PLAYER)])
+    impostor = arbiter.decide(IMPOSTOR)
+    assert not impostor.accepted and impostor.node == "" and impostor.publisher.startswith("/trajectory (")
+    assert arbiter.decide(PLAYER).node == "/robot2/x" and arbiter.decide(OWN).node == "/trajectory"
 
 
 def test_an_alternative_source_is_named_in_the_config():

@@ -213,7 +213,9 @@ def test_foreign_trajectories_and_a_bag_replay_move_no_joint(stack, tmp_path):
     assert sum(f"source='/{NAMESPACE}/intruder'" in a and "not a command source" in a and "points=51" in a
                for a in answers) == 5, answers
     assert sum("stamp=1700000001.000000000" in a for a in answers) == 2, answers  # the bag's and the impostor's
-    assert sum(f"source='/{NAMESPACE}/trajectory'" in a for a in answers) == 3, answers  # the impostor
+    # the impostor: its name with its GID, so the trajectory node does not take the answers for its own
+    assert sum(f"source='/{NAMESPACE}/trajectory (" in a for a in answers) == 3, answers
+    assert not any(f"source='/{NAMESPACE}/trajectory'" in a for a in answers), answers
     assert sum("source='/robot2/trajectory'" in a for a in answers) == 3, answers
     # It also called enable: refused (only the operator may), and said so.
     assert f"success=False message=enable refused: /{NAMESPACE}/intruder may not call it" in out, out

@@ -173,6 +173,9 @@ def test_a_trajectory_node_that_is_not_a_command_source_ends_its_goal_at_once_wi
         assert operator.call("enable").success
         assert wait_until(operator.enabled, 10.0), list(bridge.master.fault_log)
         assert operator.run.wait_for_server(timeout_sec=10.0)
+        # The graph names the trajectory node's publisher (else its refusal names nobody: see RefusalWatch)
+        assert wait_until(lambda: any(i.node_name == "trajectory" for i in
+                                      bridge.get_publishers_info_by_topic(f"/{namespace}/joint_trajectory")), 10.0)
         handle = wait_for(operator.run.send_goal_async(RunCycles.Goal(cycles=20)), 10.0)
         assert handle.accepted
         t_goal = time.monotonic()

@@ -281,8 +281,12 @@ def test_a_master_that_sends_sync_and_heartbeat_but_no_setpoints_trips_the_rpdo_
         assert wait_until(lambda: sum("RPDO timeout" in c for c in master.faults) == 4, 2.0), master.faults
         for drive in sims.drives.values():
             assert drive.rpdo_watch.events == 1 and drive.last_emcy_code == 0x8250
-            # judged on the SYNC count in lock-step: not before the deadline's periods had passed
-            assert drive.sync_count * period >= drive.rpdo_watch.heard[0x200 + drive.node_id] + timeout
+            # judged on the SYNC count in lock-step: after the deadline (last RPDO + timeout), within the
+            # SYNC after it (each SYNC checks)
+            cob_id, deadline, found = drive.rpdo_watch.last_event
+            assert cob_id == 0x200 + drive.node_id
+            assert deadline == pytest.approx(drive.rpdo_watch.heard[cob_id] + timeout)
+            assert deadline < found <= deadline + period + 1e-9, (found - deadline, period)
         assert wait_until(lambda: all(d.state == State.SWITCH_ON_DISABLED for d in sims.drives.values()), 2.0), \
             [d.state for d in sims.drives.values()]
         master._send_setpoints = sent  # the setpoints back: the communication error clears, the stop stays

@@ -175,7 +175,8 @@ def test_a_cancel_whose_stop_planning_ate_its_margin_is_planned_again_from_furth
     """On a loaded machine the stop's plans and checks can take most of the transport margin: a stop
     sent then reaches the bridge after its start, is refused, and the bridge quick-stops (seen under
     load). Here every check after the cancel takes 0.1 s of the clock: the stop planned 0.15 s ahead is
-    ready 0.2 s later, so it is planned again from 0.35 s ahead and goes out with the margin left."""
+    ready 0.2 s later, so it is planned again from 0.35 s ahead and goes out with the margin left. Every
+    piece before it went out before it (one sent after it would replace it)."""
     line, execution = make_line(settings)
     sent = []
     send = line.send
@@ -195,7 +196,10 @@ def test_a_cancel_whose_stop_planning_ate_its_margin_is_planned_again_from_furth
     at, stop = sent[-1]
     assert stop.kind == "stop"
     assert stop.start - at >= 0.5 * settings.timing["start_delay"], stop.start - at
-    assert any("stop planned again" in w for w in warnings), warnings
+    assert stop.start - at <= settings.timing["start_delay"] + 1e-9, stop.start - at  # planned again once, not more
+    assert sum("stop planned again" in w for w in warnings) == 1, warnings
+    assert sent[-1][1] is stop  # nothing after it (a piece sent after the stop would replace it)
+    assert all(piece.start < stop.start for at_, piece in sent[:-1] if at_ == at)  # those sent with it: before it
     # it joins the motion it replaced without a jump, from where it takes over
     t = np.arange(stop.start - 0.02, stop.start + 0.02, 1e-4)
     q = np.array([line.commanded(x) for x in t])
@@ -311,6 +315,14 @@ def test_the_bridge_answer_matches_only_this_goals_pieces_by_their_exact_stamp()
     watch.answer(sec, nanosec, "/ns/trajectory", int(Code.NOT_HOMED), "after the goal")
     assert watch.refused() is None
     assert sec_nanosec(2.9999999999) == (3, 0)  # (rounded up into the next second)
+    # A refusal for the sender counts only where it names this node: an impostor's (its name with its GID)
+    # or a nameless publisher's, with a stamp copied from ours, does not end the goal.
+    watch.sent(start)
+    for source in ("/ns/trajectory (010f78fd22222222)", "unnamed publisher 010f78fd", ""):
+        watch.answer(sec, nanosec, source, int(Code.NOT_A_SOURCE), "copied stamp")
+    assert watch.refused() is None
+    watch.answer(sec, nanosec, "/ns/trajectory", int(Code.NOT_A_SOURCE), "not a command source")
+    assert watch.refused() == (int(Code.NOT_A_SOURCE), "not a command source", pytest.approx(start, abs=1e-9))
 
 
 def test_a_piece_the_bridge_refuses_aborts_the_goal_at_once_with_the_bridges_reason(settings):

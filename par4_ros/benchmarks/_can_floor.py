@@ -208,8 +208,11 @@ def _steal_and_total() -> tuple[int, int]:
 
 
 def cpu_steal_and_total(cpu: int) -> tuple[int, int] | None:
-    """(steal, all) jiffies of one CPU so far (/proc/stat's cpuN line), None where it is not listed."""
+    """(steal, all) jiffies of one CPU so far (/proc/stat's cpuN line; cpu < 0, not pinned: all CPUs),
+    None where it is not listed."""
     try:
+        if cpu < 0:
+            return _steal_and_total()
         with open("/proc/stat", encoding="ascii") as stat:
             for line in stat:
                 if line.startswith(f"cpu{cpu} "):

@@ -297,6 +297,7 @@ class SimulatedDrive(PositionLoop):
             raise SdoAbortedError(ABORT_VALUE_RANGE)
         elif index == connection.CONSUMER_HEARTBEAT_TIME:
             self.master_watch.reset()
+            connection.monitors_reset(self, None)
         self._od_cache[(index, subindex)] = value  # accepted: canopen stores it right after this
 
     def _build_pdo_layouts(self) -> None:
@@ -314,6 +315,7 @@ class SimulatedDrive(PositionLoop):
     def on_nmt(self, command: int, send: Callable[[int, bytes], None]) -> None:
         if command == NMT_START:
             self._build_pdo_layouts()
+            connection.monitors_reset(self, send)  # (the RPDO deadlines start again)
             self.nmt_state = NMT_OPERATIONAL
         elif command == NMT_STOP:
             self.nmt_state = NMT_STOPPED
@@ -330,6 +332,7 @@ class SimulatedDrive(PositionLoop):
         self._od_cache.clear()
         self.master_watch.reset()
         self.rpdo_watch.reset()
+        connection.monitors_reset(self, None)  # a communication reset clears their error (no EMCY: booting)
         self.rpdo_layouts, self.tpdo_layouts = {}, []
         self.pending_target = None
         self.pending_outputs = None
@@ -443,8 +446,12 @@ class SimulatedDrive(PositionLoop):
         """Another node's heartbeat (the master's: consumed per 0x1016, sim_drive_connection.py)."""
         connection.on_heartbeat(self, producer, now, send)
 
+    def rpdo_arriving(self, cob_id: int, now: float, send: Callable[[int, bytes], None]) -> None:
+        """An RPDO at bus time `now`, before on_rpdo takes it: a deadline it comes after (sim_drive_connection)."""
+        connection.before_rpdo(self, cob_id, now, send)
+
     def rpdo_received(self, cob_id: int, now: float, send: Callable[[int, bytes], None]) -> None:
-        """An RPDO taken (on_rpdo) at bus time `now`: its deadline monitoring (sim_drive_connection)."""
+        """An RPDO taken (on_rpdo) at bus time `now`: its deadline starts again (sim_drive_connection)."""
         connection.on_rpdo(self, cob_id, now, send)
 
     def supervise(self, now: float, send: Callable[[int, bytes], None]) -> None:

@@ -99,6 +99,7 @@ class RpdoDeadlines:
         self.heard: dict[int, float] = {}  # COB-ID -> last reception
         self.failed: set[int] = set()
         self.events = 0
+        self.last_event: tuple[int, float, float] | None = None  # (COB-ID, deadline, when found)
 
     def reset(self) -> None:
         """Boot, NMT start (the layouts are read again): monitoring starts at the next reception."""
@@ -117,18 +118,37 @@ class RpdoDeadlines:
         return first
 
 
+def before_rpdo(drive, cob_id: int, now: float, send: Callable[[int, bytes], None]) -> None:
+    """An RPDO received at bus time `now`, before its values are taken: one that comes after its deadline
+    without a check in between (no SYNC, no timer run: the process was frozen) is still an RPDO timeout,
+    and the reaction starts before the values it brings."""
+    layout = drive.rpdo_layouts.get(cob_id)
+    if layout is not None and layout.deadline and cob_id not in drive.rpdo_watch.failed:
+        supervise(drive, now, send)
+
+
 def on_rpdo(drive, cob_id: int, now: float, send: Callable[[int, bytes], None]) -> None:
     """An RPDO received at bus time `now` (its values taken): its deadline starts again."""
     layout = drive.rpdo_layouts.get(cob_id)
     if layout is None or not layout.deadline:
         return
     watch = drive.rpdo_watch
-    if cob_id not in watch.failed:
-        supervise(drive, now, send)  # one that comes after its deadline without a check in between
     watch.heard[cob_id] = drive_time(drive, now)
     if cob_id in watch.failed:
         watch.failed.discard(cob_id)
         _clear_communication_error(drive, send)
+
+
+def monitors_reset(drive, send: Callable[[int, bytes], None] | None) -> None:
+    """The monitors started afresh (boot, NMT start): a communication error of theirs is gone with them
+    (EMCY 0x0000 where none is left and `send` is given)."""
+    if send is None:
+        if not drive.master_watch.failed and not drive.rpdo_watch.failed:
+            drive.error_register &= ~ERROR_COMMUNICATION
+            if drive.state != State.FAULT:
+                drive.error_register &= ~ERROR_GENERIC
+        return
+    _clear_communication_error(drive, send)
 
 
 def _clear_communication_error(drive, send: Callable[[int, bytes], None]) -> None:
@@ -179,6 +199,7 @@ def supervise(drive, now: float, send: Callable[[int, bytes], None]) -> None:
         cob_id, at = rpdo_deadline
         drive.rpdo_watch.failed.add(cob_id)
         drive.rpdo_watch.events += 1
+        drive.rpdo_watch.last_event = (cob_id, at, when)  # (deadline, found: the drive's clock)
         communication_event(drive, RPDO_TIMEOUT, at if not drive.lockstep else now, now, send)
     elif drive.master_lost and drive.state in RAMPING and not drive.lockstep and drive.last_sync_time is not None \
             and now - drive.last_sync_time > drive.interpolation_period:
@@ -197,9 +218,11 @@ def lose_master(drive, producer: int, at: float, now: float, send: Callable[[int
 def communication_event(drive, code: int, at: float, now: float, send: Callable[[int, bytes], None]) -> None:
     """A communication error `code` (heartbeat event, RPDO timeout) that happened at `at` (the drive's
     clock), found at `now`: the loop up to `at`, the EMCY, the reaction of 0x6007, then its ramp up to `now`.
-    One communication error at a time: another monitor that runs out while one's error stands (a frozen
-    master: its heartbeat, then its RPDOs) adds nothing, the reaction under way runs on."""
-    if drive.error_register & ERROR_COMMUNICATION:
+    One communication error at a time: another monitor that runs out while one's failure stands (a
+    frozen master: its heartbeat, then its RPDOs) adds nothing, the reaction under way runs on. (Judged on
+    the monitors' failures, which the caller has just added to: not on the error register's bit, which
+    a reset of the monitors may leave set.)"""
+    if len(drive.master_watch.failed) + len(drive.rpdo_watch.failed) > 1:
         return
     if not drive.lockstep:
         drive.advance_physics(at)  # the last setpoints up to the instant the timer ran out

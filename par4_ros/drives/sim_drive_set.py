@@ -325,11 +325,12 @@ class SimulatedDriveSet:
         for drive in self.drives.values():
             if cob_id in drive.rpdo_layouts:
                 with drive.lock:
+                    now, send = time.monotonic() if sent is None else sent, self._sender(timestamp, sent)
+                    drive.rpdo_arriving(cob_id, now, send)
                     if not drive.on_rpdo(cob_id, data, sent):
                         self.bad_frames += 1
                     else:
-                        drive.rpdo_received(cob_id, time.monotonic() if sent is None else sent,
-                                            self._sender(timestamp, sent))
+                        drive.rpdo_received(cob_id, now, send)
                 return
         if cob_id - node_id == 0x700 and node_id not in self.drives and len(data) == 1:
             # another node's heartbeat (the master's): the drives consume it (0x1016), as received

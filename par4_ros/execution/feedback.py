@@ -10,6 +10,7 @@ import threading
 
 import numpy as np
 
+from ..codes import Code
 from ..command_source import StreamOwnerWatch
 from .timeline import DelayEstimator
 
@@ -174,6 +175,11 @@ class RefusalWatch:
             if self._refused is not None or (int(sec), int(nanosec)) not in self._sent:
                 return
             if source and self.own and source != self.own:
+                return
+            # A refusal for the sender (NOT_A_SOURCE, answered unread) counts only where it names this
+            # node: one that names nobody (a publisher the graph did not name) may be another's with a
+            # stamp copied from ours, and must not end this goal.
+            if code == Code.NOT_A_SOURCE and not source:
                 return
             self._refused = (int(code), message, sec + nanosec * 1e-9)
 

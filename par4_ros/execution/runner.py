@@ -289,23 +289,30 @@ class Execution:
             lead = min(0.05, settings.timing["start_delay"])
         else:
             lead = settings.timing["start_delay"]
-        # Planned from `lead` ahead. A cancel's stop whose planning took more than half of that (a loaded
-        # machine: up to three plans and checks) is planned again from further ahead by what it took, so
-        # it still reaches the bridge before its start; STOP_REPLANS times at most, then it goes as it is
-        # (late: the bridge quick-stops, the safe result). A fault's stop is never moved later.
-        replans = 0 if fault else STOP_REPLANS
+        # Planned from `lead` ahead. A cancel's stop that is ready with less than half of the configured
+        # lead left (a loaded machine: up to three plans and checks) is planned again from that lead plus
+        # what the planning took, so it still reaches the bridge before its start; STOP_REPLANS times at
+        # most, then it goes as it is (late: the bridge quick-stops, the safe result). A fault's stop is
+        # never moved later.
+        replans, base = (0 if fault else STOP_REPLANS), lead
         for attempt in range(replans + 1):
             planning_started = self.now()
             t_stop = planning_started - timeline.delay + lead  # plan time
             trajectory = self._stop_trajectory(timeline, settings, t_stop)
             plan = settings.checker.check(trajectory)
             spent = self.now() - planning_started
-            if spent <= 0.5 * lead or attempt == replans:
+            if lead - spent >= 0.5 * base or attempt == replans:
                 break
             self.logger.warning(f"stop planned again from further ahead: its planning took {spent:.3f} s of "
                                 f"its {lead:.3f} s lead")
-            lead += spent
+            lead = base + spent
         timeline.truncate(t_stop)
+        # Pieces before the stop that have not gone out yet go first, in order: sent after it, one would
+        # replace it (the bridge's rule: a trajectory replaces what starts at or after its start). Only a
+        # re-planned stop reaches beyond what the monitor has sent.
+        for earlier in list(timeline.pieces):
+            if not earlier.sent:
+                self.send(earlier)
         stop = timeline.add(self.make_piece("stop", t_stop, trajectory, plan, settings))
         self.send(stop)
         self.logger.info(f"stopping ({reason}): {stop.duration:.3f} s from t = {t_stop:.3f}")

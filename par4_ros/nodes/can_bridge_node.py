@@ -16,9 +16,9 @@ each command's stamp (par4_ros.drives.gripper).
 
 Who may move the robot (par4_ros.command_source): trajectories (and gripper commands) are executed only from the nodes in
 `command_sources` (default: the trajectory node of this namespace), recognised per message by the
-publisher's GID (a publisher the graph lists before naming its node is waited for, 0.5 s at most);
-others are refused unread, answered NOT_A_SOURCE, counted, logged once per publisher and reported in
-/diagnostics.
+publisher's GID (a publisher the graph lists before naming its node is waited for, 0.5 s at most,
+while no stream plays); others are refused unread (trajectories answered NOT_A_SOURCE), counted, logged
+once per publisher and reported in /diagnostics.
 `enable` and `reset_fault` may be called by the nodes in `callers.<service>`; the caller of every
 service is logged. halt and disable are open to everyone.
 """
@@ -44,7 +44,7 @@ from par4_msgs.msg import DriveState, GripperCommand, TrajectoryResult
 
 from ..bag.fastcdr import FastPathError, joint_trajectory_header
 from ..codes import Code
-from ..command_source import CallerRules, Endpoint, SourceArbiter, node_fqn, normalize_gid, wait_until_named
+from ..command_source import CallerRules, Endpoint, SenderLookup, SourceArbiter, node_fqn, normalize_gid
 from ..config import ConfigError, flatten, load_parameters, unflatten
 from ..drives import factory
 from ..drives.bridge_config import BridgeConfig
@@ -75,6 +75,7 @@ GUARDED_SERVICES = ("enable", "reset_fault", "home", "calibrate")
 SOURCE_REFRESH_PERIOD = 1.0  # s between looks at the graph's publishers of joint_trajectory
 STATE_HISTORY_DEPTH = 100  # samples kept per state topic for subscribers that fall behind (0.5 s of joint_states)
 FOREIGN_WARN_WINDOW = 10.0   # s: /diagnostics warns this long after a refused trajectory
+ANSWERS_PER_SECOND = 20       # refused trajectories answered per publisher and second at most (a flood is not echoed)
 NODE_RANGES = {"publish_rate": (1.0, 1000.0), "node_timeout": (0.0, 60.0), "drive_state_rate": (0.5, 100.0), "diagnostics_rate": (0.1, 10.0),
                # the simulated drives' model (negative gravity_torque: from the dynamics)
                "sim.gravity_torque": (-1.0, 1000.0), "sim.bandwidth": (1e-3, 1000.0), "sim.damping": (1e-3, 10.0),
@@ -211,7 +212,8 @@ class CanBridgeNode(Node):
         except ValueError as error:
             raise SystemExit(f"can_bridge: invalid parameters: {error}") from error
         self._arbiter_lock = threading.Lock()
-        self._waited_for_name: set[bytes] = set()  # publishers the graph did not name in GRAPH_CATCH_UP_S
+        self._sender_lookup = SenderLookup(self._refresh_sources)  # (a sender the graph does not name yet)
+        self._answers_per_publisher: dict[str, tuple[int, int]] = {}  # publisher -> (second, answers in it)
         self._last_refusal = -math.inf
         self.stream_source = ""  # the command source whose trajectory was accepted last
         self.model = Par4Model.from_parameters(params)
@@ -379,12 +381,14 @@ class CanBridgeNode(Node):
             return None
         gid = normalize_gid(gid)
 
-        def named() -> bool:
+        def names(g: bytes) -> bool:
             with self._arbiter_lock:
-                return arbiter.names(gid)
-        # Waited out once per publisher: one that stays unnamed delays only its first message.
-        if gid not in self._waited_for_name and not wait_until_named(named, self._refresh_sources):
-            self._waited_for_name.add(gid)
+                return arbiter.names(g)
+
+        def listed_unnamed(g: bytes) -> bool:
+            with self._arbiter_lock:
+                return arbiter.listed_unnamed(g)
+        self._sender_lookup.settle(gid, names, listed_unnamed, self._may_wait_for_the_graph)
         with self._arbiter_lock:
             decision = arbiter.decide(gid)
         if decision.accepted:
@@ -400,18 +404,34 @@ class CanBridgeNode(Node):
                                       "(further ones from it are counted in /diagnostics, not logged)")
         return None
 
+    def _may_wait_for_the_graph(self) -> bool:
+        """Whether a message's intake may wait for the graph to name its sender: not while a stream plays
+        (SenderLookup)."""
+        try:
+            return not self.master.player.continuing(time.monotonic())
+        except BusProcessGone:
+            return False
+
     def _answer_refused_trajectory(self, data: bytes, info: dict) -> None:
         """A trajectory refused for its sender is answered as a read one is (joint_trajectory_results),
-        from its header alone: its sender learns at once why nothing moves. Its node is the source
-        named in the answer where the graph names it, else none (a sender matches it by stamp)."""
+        from its header alone: its sender learns at once why nothing moves. `source`: its node where the
+        graph names it and it is not a source's name, else the publisher as refused ('unnamed publisher
+        <gid>', '/ns/trajectory (<gid>)' for an impostor), so that no sender takes the answer for its own
+        piece's but the one refused. At most ANSWERS_PER_SECOND per publisher (a flood is not echoed)."""
         decision = info.get("refusal")
         if decision is None:
+            return
+        second = int(time.monotonic())
+        window, count = self._answers_per_publisher.get(decision.publisher, (second, 0))
+        count = count + 1 if window == second else 1
+        self._answers_per_publisher[decision.publisher] = (second, count)
+        if count > ANSWERS_PER_SECOND:
             return
         try:
             sec, nanosec, frame_id, points = joint_trajectory_header(data)
         except FastPathError:  # big-endian or malformed: no stamp to answer with
             return
-        result = TrajectoryResult(source=decision.node, points=points,
+        result = TrajectoryResult(source=decision.node or decision.publisher, points=points,
                                   error_code=error_code(Code.NOT_A_SOURCE, f"from {decision.publisher}: {decision.reason}"))
         result.header.stamp.sec, result.header.stamp.nanosec, result.header.frame_id = sec, nanosec, frame_id
         self.trajectory_results_pub.publish(result)

@@ -103,8 +103,6 @@ def describe_caller(caller: str | None, guid: bytes | None) -> str:
     return f"an unidentified caller (client {guid.hex()} not in the ROS graph)"
 
 
-
-
 def identify(node: Node, service_name: str, header: Any) -> tuple[str | None, str]:
     """(fully qualified caller node or None, text for the log) of a request header.
 
