@@ -610,3 +610,34 @@ def test_without_a_sync_thread_the_bus_process_still_collects_its_young_generati
         ours.send((None, "server", "close", (), {}))
         serving.join(timeout=5.0)
         server.close()
+
+
+@pytest.mark.parametrize("bus", [{"params": {"gripper_output": {"joint": 2, "bit": 17}}}], indirect=True)
+def test_a_gripper_switch_is_mapped_after_the_trajectory_that_came_before_it(bus):
+    """A late trajectory (stamped 0.2 s ago) starts a stream that plays that much later; a gripper switch
+    for it, sent while the bus process still checks the trajectory (4001 points, the torque model on each),
+    is mapped onto the bus's clock after it, with that delay: due in 0.5 s of plan time plus the delay.
+    Mapped before it (with no stream playing yet) it would fire the delay early, 0.3 s from now."""
+    import re
+    import threading
+
+    from drives_fixtures import quintic_move
+
+    late = 0.2
+    t, p, v, a = quintic_move(bus.commanded, [0.05, 0.0, 0.0, 0.0], 4.0, dt=0.001)
+    start = time.monotonic() - late
+    answers = {}
+    submitting = threading.Thread(target=lambda: answers.update(
+        trajectory=bus.submit_trajectory(t, p, v, a, start_time=start)))
+    submitting.start()
+    time.sleep(0.002)  # the trajectory's request is on its way first
+    ok, text = bus.submit_gripper_switch(start + late + 0.3, True, "p1")  # 0.3 s from now on the plan clock
+    asked = time.monotonic()
+    submitting.join(10.0)
+    code, message = answers["trajectory"]
+    assert code == Code.SUCCESS and message.startswith("late"), message
+    assert ok, text
+    delay = float(re.search(r"started now, (\d+) ms after", message).group(1)) / 1e3
+    in_s = float(re.search(r"in (\d+) ms", text).group(1)) / 1e3
+    # with the stream's delay (>= 0.2 s): 0.3 s + delay from when it was asked, give or take the check's time
+    assert delay >= late and in_s > 0.3 + 0.5 * delay, (in_s, delay, asked)

@@ -158,7 +158,7 @@ class BusServer:
             identifier, kind, name = request[0], request[1], request[2]
             if name in SLOW:
                 threading.Thread(target=self._answer, args=(request,), name=f"bus-{name}", daemon=True).start()
-            elif name in ("submit_trajectory", "submit"):
+            elif name in ("submit_trajectory", "submit", "submit_gripper_switch"):
                 # Off this loop (a trajectory's checks take 1.5-2 ms a piece, the torque model longer per
                 # point), in a thread below the bus's own (submission_priority), but one after the other in
                 # the order they came: each trajectory replaces what would start at or after its own start,
@@ -166,9 +166,13 @@ class BusServer:
                 # the piece after that refused (it starts elsewhere than the hole): a quick stop.
                 # A halt or disable sent after it is served at once on this loop: the trajectory carries
                 # the stop count of its arrival and is refused if one came meanwhile.
+                # A gripper switch goes the same way, after the trajectories that came before it: mapped
+                # onto the bus's clock with the stream delay that a late trajectory being checked is
+                # about to set (its plan plays that much later), not with the one before it.
                 identifier, kind, name, args, kwargs = request
-                self._submissions.put((identifier, kind, name, args,
-                                       {**kwargs, "stop_count": self.master.stop_count}))
+                if name != "submit_gripper_switch":
+                    kwargs = {**kwargs, "stop_count": self.master.stop_count}
+                self._submissions.put((identifier, kind, name, args, kwargs))
             else:
                 self._answer(request)
             if kind == "server" and name == "close":
