@@ -67,6 +67,17 @@ class SentByMaster:
         master.bus.send, master.bus.send_frame = counting, counting_frame
 
 
+def skip_if_this_process_stalled_beyond_the_buffers(master, since: int) -> None:
+    """A stall of this whole process (master and drives' thread) longer than the drives' buffer and
+    extrapolation quick-stops them, rightly: the machine's (two busy loops beside this test: 146-306 ms
+    here), not what the test is about. Said with the stall; any other failure stays a failure."""
+    stalls = list(master.stats.stalls)[since:]
+    bound = master.buffer_lead_periods * master.config.sync_period + master.config.extrapolation_time
+    if stalls and max(stalls) > bound:
+        pytest.skip(f"machine load: this process stalled {1e3 * max(stalls):.0f} ms, beyond the drives' buffer and "
+                    f"extrapolation ({1e3 * bound:.0f} ms): they quick-stopped, as they must")
+
+
 def _drives(master, sims):
     return [sims.drives[node] for node in master.config.node_ids]
 
@@ -157,9 +168,13 @@ def test_records_go_ahead_and_a_move_plays_through_to_its_end():
     with bridge(enable=True, **KERNEL) as (master, sims):
         lead = master.buffer_lead_periods
         assert lead == 20
+        stalls_before = len(master.stats.stalls)
         end = _move(master, duration=0.5)
         assert wait_until(lambda: all(len(d.ip_buffer) >= lead for d in _drives(master, sims)))
-        assert wait_until(lambda: np.allclose([d.q for d in _drives(master, sims)], end, atol=2e-3), timeout=3.0)
+        reached = wait_until(lambda: np.allclose([d.q for d in _drives(master, sims)], end, atol=2e-3), timeout=3.0)
+        if not reached:
+            skip_if_this_process_stalled_beyond_the_buffers(master, stalls_before)
+        assert reached, (list(master.fault_log), master.stats.missed_periods)
         assert all(d.ip_buffer.overflows == 0 for d in _drives(master, sims))
         assert not master.faults
 
