@@ -1,4 +1,5 @@
 """Test defaults: DDS stays on this host, each test module on a ROS domain of its own."""
+import gc
 import itertools
 import os
 
@@ -26,6 +27,22 @@ hypothesis_settings.load_profile(os.environ.get("PAR4_HYPOTHESIS", "repeatable")
 _FIRST_DOMAIN, _DOMAINS = 101, 130
 _SEED = int(os.environ["ROS_DOMAIN_ID"]) * 41
 _MODULE_INDEX = itertools.count()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def earlier_modules_objects_frozen():
+    """The objects the modules before this one left are out of the collector's way while it runs
+    (gc.freeze; collected first, given back after it). Without it a full collection scanned them all in
+    the middle of a test: 130 ms for 160 000 objects after six modules, about 200 ms late in a run, with
+    every thread of this process stopped. That is as long as the stalls that quick-stopped the
+    wall-clock drives of in-process masters in CI (186 and 228 ms) on a machine with nothing else to do.
+    (The bus process, the node's layout, freezes its own: drives/bus_process.py.) Measured over six
+    modules: the longest collection inside a test 225 ms without, and none above the module starts' own
+    (65-106 ms, between tests) with it."""
+    gc.collect()
+    gc.freeze()
+    yield
+    gc.unfreeze()
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -70,7 +70,9 @@ class SentByMaster:
 def skip_if_this_process_stalled_beyond_the_buffers(master, since: int) -> None:
     """A stall of this whole process (master and drives' thread) longer than the drives' buffer and
     extrapolation quick-stops them, rightly: the machine's (two busy loops beside this test: 146-306 ms
-    here), not what the test is about. Said with the stall; any other failure stays a failure."""
+    here), not what the test is about. Said with the stall; any other failure stays a failure. (In CI
+    such stalls were this process's own full collections, 186-228 ms: conftest keeps the earlier
+    modules' objects out of them now.)"""
     stalls = list(master.stats.stalls)[since:]
     bound = master.buffer_lead_periods * master.config.sync_period + master.config.extrapolation_time
     if stalls and max(stalls) > bound:
