@@ -150,9 +150,6 @@ class SourceArbiter:
             gids |= pinned
         return gids
 
-    def knows(self, gid: bytes) -> bool:
-        return any(same_gid(gid, e.gid) for e in self._endpoints)
-
     def listed_unnamed(self, gid: bytes) -> bool:
         """The graph lists this publisher, but not yet with its node's name (see names)."""
         return any(same_gid(gid, e.gid) and UNKNOWN_NODE_NAME in e.node for e in self._endpoints)

@@ -175,7 +175,7 @@ def test_a_cancel_whose_stop_planning_ate_its_margin_is_planned_again_from_furth
     """On a loaded machine the stop's plans and checks can take most of the transport margin: a stop
     sent then reaches the bridge after its start, is refused, and the bridge quick-stops (seen under
     load). Here every check after the cancel takes 0.1 s of the clock: the stop planned 0.15 s ahead is
-    ready 0.2 s later, so it is planned again from 0.35 s ahead and goes out with the margin left. Every
+    ready 0.1 s later, so it is planned again from 0.25 s ahead and goes out with the margin left. Every
     piece before it went out before it (one sent after it would replace it)."""
     line, execution = make_line(settings)
     sent = []

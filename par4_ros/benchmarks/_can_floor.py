@@ -203,7 +203,12 @@ class FloorTwin:
 def _steal_and_total() -> tuple[int, int]:
     """(steal, all) jiffies of all CPUs so far (/proc/stat): the hypervisor's share, when it says."""
     with open("/proc/stat", encoding="ascii") as stat:
-        values = [int(v) for v in stat.readline().split()[1:]]
+        return _steal_of(stat.readline())
+
+
+def _steal_of(line: str) -> tuple[int, int]:
+    """(steal, all) jiffies of one /proc/stat cpu line."""
+    values = [int(v) for v in line.split()[1:]]
     return (values[7] if len(values) > 7 else 0), sum(values[:8])
 
 
@@ -216,8 +221,7 @@ def cpu_steal_and_total(cpu: int) -> tuple[int, int] | None:
         with open("/proc/stat", encoding="ascii") as stat:
             for line in stat:
                 if line.startswith(f"cpu{cpu} "):
-                    values = [int(v) for v in line.split()[1:]]
-                    return (values[7] if len(values) > 7 else 0), sum(values[:8])
+                    return _steal_of(line)
     except OSError:
         pass
     return None

@@ -142,24 +142,18 @@ def on_rpdo(drive, cob_id: int, now: float, send: Callable[[int, bytes], None]) 
 def monitors_reset(drive, send: Callable[[int, bytes], None] | None) -> None:
     """The monitors started afresh (boot, NMT start): a communication error of theirs is gone with them
     (EMCY 0x0000 where none is left and `send` is given)."""
-    if send is None:
-        if not drive.master_watch.failed and not drive.rpdo_watch.failed:
-            drive.error_register &= ~ERROR_COMMUNICATION
-            if drive.state != State.FAULT:
-                drive.error_register &= ~ERROR_GENERIC
-        return
     _clear_communication_error(drive, send)
 
 
-def _clear_communication_error(drive, send: Callable[[int, bytes], None]) -> None:
+def _clear_communication_error(drive, send: Callable[[int, bytes], None] | None) -> None:
     """Every monitored producer and RPDO heard again: the communication error clears (EMCY 0x0000 when
-    no error is left)."""
+    no error is left, unless `send` is None)."""
     if drive.master_watch.failed or drive.rpdo_watch.failed or not drive.error_register & ERROR_COMMUNICATION:
         return
     drive.error_register &= ~ERROR_COMMUNICATION
     if drive.state != State.FAULT:
         drive.error_register &= ~ERROR_GENERIC
-    if drive.error_register == 0:
+    if drive.error_register == 0 and send is not None:
         send(0x80 + drive.node_id, emcy.encode(0x0000, 0))
 
 

@@ -298,8 +298,7 @@ class Execution:
         for attempt in range(replans + 1):
             planning_started = self.now()
             t_stop = planning_started - timeline.delay + lead  # plan time
-            trajectory = self._stop_trajectory(timeline, settings, t_stop)
-            plan = settings.checker.check(trajectory)
+            trajectory, plan = self._stop_trajectory(timeline, settings, t_stop)
             spent = self.now() - planning_started
             if lead - spent >= 0.5 * base or attempt == replans:
                 break
@@ -319,7 +318,9 @@ class Execution:
         return stop
 
     def _stop_trajectory(self, timeline: Timeline, settings: Settings, t_stop: float):
-        """The jerk-limited stop of the timeline from plan time t_stop (a hold where it is not moving)."""
+        """(trajectory, its check): the jerk-limited stop of the timeline from plan time t_stop (a hold
+        where it is not moving). A stop chosen by its check keeps that check (checked once)."""
+        plan = None
         piece = timeline.piece_at(t_stop)
         if piece is None or t_stop >= timeline.end:
             # Not moving yet, or already done: hold where the command rests (replaces what is queued).
@@ -347,12 +348,13 @@ class Execution:
                         candidate = None
                     if candidate is None:
                         break
-                    if settings.checker.check(candidate).feasible:
-                        trajectory = candidate
+                    checked = settings.checker.check(candidate)
+                    if checked.feasible:
+                        trajectory, plan = candidate, checked
                         break
                 if trajectory is None:  # the plan itself reaches rest sooner (or the stop failed): finish it
                     trajectory = Tail(piece.trajectory, local)
-        return trajectory
+        return trajectory, plan if plan is not None else settings.checker.check(trajectory)
 
     def abandon(self, timeline: Timeline, settings: Settings, now: float) -> None:
         """The drives no longer play this timeline (the bridge refused a piece of it and quick-stopped a

@@ -24,7 +24,6 @@ import ctypes
 import os
 import sys
 import threading
-import time
 import traceback
 from typing import Any, Callable
 
@@ -36,7 +35,7 @@ from rclpy.serialization import deserialize_message
 from rclpy.type_support import check_is_valid_msg_type, check_is_valid_srv_type
 from rclpy.waitable import NumberOfEntities, Waitable
 
-from ..command_source import GRAPH_CATCH_UP_S, UNKNOWN_NODE_NAME, node_fqn, normalize_gid, same_gid
+from ..command_source import GRAPH_CATCH_UP_S, UNKNOWN_NODE_NAME, node_fqn, normalize_gid, same_gid, wait_until_named
 from .direct_loop import TakenAndDropped
 
 # pybind11 keeps a simple C++ object's address right after the Python object header.
@@ -111,14 +110,15 @@ def identify(node: Node, service_name: str, header: Any) -> tuple[str | None, st
     own), or not at all. That is waited out for up to GRAPH_CATCH_UP_S, so a caller that `callers.*`
     admits is not refused for being quick."""
     guid = request_writer_guid(header)
-    deadline = time.monotonic() + GRAPH_CATCH_UP_S
-    while True:
+    found: list[str | None] = [None]
+
+    def look_up() -> None:
         caller = caller_node(node, service_name, guid)
-        if caller is not None and UNKNOWN_NODE_NAME in caller:
-            caller = None
-        if caller is not None or guid is None or time.monotonic() >= deadline:
-            return caller, describe_caller(caller, guid)
-        time.sleep(0.01)
+        found[0] = None if caller is not None and UNKNOWN_NODE_NAME in caller else caller
+    if guid is None:
+        return None, describe_caller(None, guid)
+    wait_until_named(lambda: found[0] is not None, look_up, GRAPH_CATCH_UP_S)
+    return found[0], describe_caller(found[0], guid)
 
 
 class _OneEntity(Waitable):
